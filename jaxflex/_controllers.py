@@ -1,0 +1,336 @@
+"""Controllers of MODEL.md §6 as pure JAX: inverse control, three stabilizers, the switch.
+
+A controller is an immutable ``equinox.Module``. Every gain a user may tune is an
+array leaf (``lambda_e``, ``Q``, ``R``, ``Q_f``, ``R_f``, ``velocity_gain``,
+``t_switch``); only the stabilizer kind is static. Before integrating, the driver
+calls :meth:`AbstractController.prepare` once (the LQR gains are solved there, in
+JAX, so gradients flow from the closed loop into ``Q`` and ``R``), then
+:meth:`AbstractController.dynamics` at every right-hand-side evaluation.
+
+The right-hand side shares one Cholesky factorization of ``M`` between the
+inverse controller and the plant: with ``sol = M^-1 [f0, E1]``,
+``a = C0 sol_0``, ``D = C0 sol_1`` and the closed-loop acceleration is
+``zdd = sol_0 + sol_1 u_r``, so no second solve is needed.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import _show, check_finite, check_shape, is_concrete
+from ._custom_types import Array, Float, PyTree
+from ._linearize import _decoupled_model, _linearize
+from ._maneuver import Maneuver, reference
+from ._mechanics import (
+    _damping_diag,
+    _input_matrix,
+    _mass_and_bias,
+    _spd_solve,
+    _stiffness_diag,
+)
+from ._robot import Robot
+
+__all__ = [
+    "AbstractController",
+    "OpenLoop",
+    "PaperController",
+    "STABILIZERS",
+    "paper_controller",
+    "paper_composite_weights",
+]
+
+STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
+
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class AbstractController(eqx.Module):
+    """Interface of a control law usable by :func:`jaxflex.simulate`.
+
+    A controller may have one or two phases: ``switch_time()`` returns ``None`` for a
+    single law over the whole run, or the time ``t_s`` (s) at which phase 0 hands
+    over to phase 1. The driver integrates the phases as separate solves joined at
+    ``t_s``, so the discontinuity is never stepped over and ``d/dt_s`` is exact.
+    """
+
+    @abc.abstractmethod
+    def prepare(self, robot: Robot, maneuver: Maneuver) -> PyTree:
+        """Gains computed once per simulation (differentiable); any pytree."""
+
+    @abc.abstractmethod
+    def dynamics(self, phase: int, t, z, zd, xs, robot: Robot, maneuver: Maneuver, prepared):
+        """Closed-loop ``(zdd, u)`` at one state; ``xs`` is the integral of ``y - y_r``."""
+
+    def switch_time(self):
+        """``t_s`` in s, or ``None`` for a single-phase law."""
+        return None
+
+    def check(self, robot: Robot, maneuver: Maneuver, t_final: float) -> None:
+        """Raise ``ValueError`` for gains or sizes that do not fit ``robot``."""
+
+
+def _plant(robot: Robot, z, zd):
+    """``(M, f0, E)`` with ``f0 = -h - K q - C qd`` (the unforced generalized force)."""
+    M, h = _mass_and_bias(robot, z, zd)
+    p = robot.p
+    elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
+    f0 = (-h).at[p:].add(-elastic)
+    return M, f0, _input_matrix(robot, z)
+
+
+class OpenLoop(AbstractController):
+    """An input law ``u = fn(t, z, zd)`` (open loop or any state feedback), one phase.
+
+    ``fn`` must be a pure JAX function returning shape (m,) (N, N m).
+    """
+
+    fn: Callable
+
+    def prepare(self, robot, maneuver):
+        return None
+
+    def dynamics(self, phase, t, z, zd, xs, robot, maneuver, prepared):
+        u = jnp.asarray(self.fn(t, z, zd), dtype=jnp.float64)
+        M, f0, E = _plant(robot, z, zd)
+        return _spd_solve(M, f0 + E @ u), u
+
+
+def _inverse_dynamics(robot, maneuver, lambda_e, t, z, zd, xs, u_f):
+    """Inverse (feedback-linearizing) controller, MODEL.md eq. 4–6, and the plant."""
+    p = robot.p
+    M, f0, E = _plant(robot, z, zd)
+    E1, E2 = E[:, :p], E[:, p:]
+    sol = _spd_solve(M, jnp.concatenate([(f0 + E2 @ u_f)[:, None], E1], axis=1))
+    a, D = sol[:p, 0], sol[:p, 1:]
+    y_r, yd_r, ydd_r = reference(maneuver, t)
+    e, ed = z[:p] - y_r, zd[:p] - yd_r
+    lam = lambda_e
+    v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
+    u_r = jnp.linalg.solve(D, v - a)
+    zdd = sol[:, 0] + sol[:, 1:] @ u_r
+    return zdd, jnp.concatenate([u_r, u_f])
+
+
+def paper_composite_weights(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonals of the composite LQR's ``Q`` (2n) and ``R`` (m) used for the paper.
+
+    Positions: 1 for the ``3 + N`` rigid coordinates and 0.8 for the modal ones, as
+    printed (paper eq. 12, ``Q = diag(1 x5, 0.8 x4, ...)``). The printed ``Q`` is cut
+    after nine entries; the velocity weights are this project's documented choice,
+    0.3 for rigid and 0.2 for modal velocities, the same velocity-to-position ratio
+    as the paper's decoupled ``Q_f = diag(1, 1, .8, .8, .3, .3, .2, .2)``. ``R = I``.
+    """
+    p, nq = robot.p, robot.nq
+    q = np.concatenate([np.ones(p), np.full(nq, 0.8), np.full(p, 0.3), np.full(nq, 0.2)])
+    return q, np.ones(robot.m)
+
+
+def paper_decoupled_weights(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonals of the decoupled LQR's ``Q_f`` (2 N n_e) and ``R_f`` (s).
+
+    The paper's ``Q_f = diag(1, 1, .8, .8, .3, .3, .2, .2)`` with ``x_f = (q, q')`` in
+    MODEL.md's order: the modal positions ``(q11, q12, q21, q22)`` weigh
+    ``(1, 1, .8, .8)`` and the modal velocities ``(.3, .3, .2, .2)``, i.e. 1 / 0.3 for
+    the first link and 0.8 / 0.2 for the second. For other sizes the pattern is
+    extended per link: the first link 1 / 0.3, every later link 0.8 / 0.2. ``R_f = I``.
+    """
+    ne, N = robot.n_modes, robot.n_links
+    pos = np.concatenate([np.full(ne, 1.0 if i == 0 else 0.8) for i in range(N)])
+    vel = np.concatenate([np.full(ne, 0.3 if i == 0 else 0.2) for i in range(N)])
+    return np.concatenate([pos, vel]), np.ones(robot.n_actuators)
+
+
+def _check_matrix(name, X, size, *, definite: bool):
+    check_shape(name, X, (size, size))
+    check_finite(name, X)
+    if not is_concrete(X) or size == 0:
+        return
+    Xn = np.asarray(X)
+    if not np.allclose(Xn, Xn.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(Xn).max())):
+        raise ValueError(f"{name} is not symmetric: max |{name} - {name}^T| = "
+                         f"{np.abs(Xn - Xn.T).max():.3g}")
+    w = np.linalg.eigvalsh(0.5 * (Xn + Xn.T))
+    if definite and w.min() <= 0:
+        raise ValueError(f"{name} must be positive definite; smallest eigenvalue {w.min():.6g}")
+    if not definite and w.min() < -1e-12 * max(1.0, abs(w).max()):
+        raise ValueError(
+            f"{name} must be positive semidefinite; smallest eigenvalue {w.min():.6g}"
+        )
+
+
+def _as_weight_matrix(x):
+    x = jnp.asarray(x, dtype=jnp.float64)
+    return jnp.diag(x) if x.ndim == 1 else x
+
+
+class PaperController(AbstractController):
+    """The paper's design: inverse control, then a stabilizer switched in at ``t_switch``.
+
+    ``stabilizer``:
+      - ``"none"``: the inverse controller alone (``u_f = 0``) for the whole run;
+      - ``"composite"``: inverse control until ``t_switch``, then the composite LQR
+        ``u = -F (x - x*)`` on all inputs (inverse controller off);
+      - ``"composite_only"``: the composite LQR from ``t = 0`` (``t_switch`` unused);
+      - ``"decoupled"``: inverse control throughout; from ``t_switch`` the link
+        actuators apply ``u_f = -K_f (q, q')`` (decoupled flexible-mode LQR);
+      - ``"velocity"``: inverse control throughout; from ``t_switch``
+        ``u_f = -velocity_gain E22^T q'``.
+
+    Attributes:
+        stabilizer: one of :data:`STABILIZERS` (static).
+        lambda_e: triple pole of the tracking error dynamics, 1/s (> 0).
+        t_switch: switching time, s.
+        Q, R: composite LQR weights, (2n, 2n) and (m, m).
+        Q_f, R_f: decoupled LQR weights, (2 N n_e, 2 N n_e) and (s, s).
+        velocity_gain: ``lambda`` of the velocity feedback, N m s (per unit modal rate).
+    """
+
+    stabilizer: str = eqx.field(static=True)
+    lambda_e: Float[Array, ""] = eqx.field(converter=_f64)
+    t_switch: Float[Array, ""] = eqx.field(converter=_f64)
+    Q: Float[Array, "2n 2n"] = eqx.field(converter=_as_weight_matrix)
+    R: Float[Array, "m m"] = eqx.field(converter=_as_weight_matrix)
+    Q_f: Float[Array, "2nq 2nq"] = eqx.field(converter=_as_weight_matrix)
+    R_f: Float[Array, "s s"] = eqx.field(converter=_as_weight_matrix)
+    velocity_gain: Float[Array, ""] = eqx.field(converter=_f64)
+
+    def __check_init__(self):
+        if self.stabilizer not in STABILIZERS:
+            raise ValueError(f"stabilizer = {self.stabilizer!r}; expected one of {STABILIZERS}")
+
+    # --------------------------------------------------------------- interface
+    def switch_time(self):
+        if self.stabilizer in ("none", "composite_only"):
+            return None
+        return self.t_switch
+
+    def check(self, robot, maneuver, t_final):
+        check_finite("lambda_e", self.lambda_e)
+        if is_concrete(self.lambda_e) and not float(self.lambda_e) > 0:
+            raise ValueError(f"lambda_e = {_show(self.lambda_e)}; expected > 0 (1/s)")
+        if self.switch_time() is not None:
+            check_finite("t_switch", self.t_switch)
+            if is_concrete(self.t_switch) and not 0.0 <= float(self.t_switch) <= t_final:
+                raise ValueError(
+                    f"t_switch = {_show(self.t_switch)} s; expected 0 <= t_switch <= "
+                    f"t_final = {t_final} s"
+                )
+        if self.stabilizer in ("composite", "composite_only"):
+            _check_matrix("Q", self.Q, 2 * robot.n, definite=False)
+            _check_matrix("R", self.R, robot.m, definite=True)
+        if self.stabilizer == "decoupled":
+            if robot.nq == 0 or robot.n_actuators == 0:
+                raise ValueError(
+                    "stabilizer 'decoupled' needs flexible links with link actuators; robot has "
+                    f"n_modes = {robot.n_modes}, n_actuators = {robot.n_actuators}"
+                )
+            _check_matrix("Q_f", self.Q_f, 2 * robot.nq, definite=False)
+            _check_matrix("R_f", self.R_f, robot.n_actuators, definite=True)
+        if self.stabilizer == "velocity":
+            check_finite("velocity_gain", self.velocity_gain)
+            if is_concrete(self.velocity_gain) and not float(self.velocity_gain) >= 0:
+                raise ValueError(
+                    f"velocity_gain = {_show(self.velocity_gain)}; expected >= 0"
+                )
+
+    def prepare(self, robot, maneuver):
+        from ._riccati import lqr
+
+        gains = {}
+        if self.stabilizer in ("composite", "composite_only"):
+            A, B = _linearize(robot, maneuver.y_target)
+            gains["F"] = lqr(A, B, self.Q, self.R, eigenvalues=False).K
+        if self.stabilizer == "decoupled":
+            model = _decoupled_model(robot, maneuver.y_target)
+            gains["K_f"] = lqr(model.A_f, model.B_f, self.Q_f, self.R_f, eigenvalues=False).K
+        return gains
+
+    def _flexible_input(self, phase, zd, z, robot, prepared):
+        p = robot.p
+        if phase == 0 or self.stabilizer == "none":
+            return jnp.zeros(robot.n_actuators)
+        if self.stabilizer == "decoupled":
+            return -prepared["K_f"] @ jnp.concatenate([z[p:], zd[p:]])
+        if self.stabilizer == "velocity":
+            E22 = _input_matrix(robot, z)[p:, p:]
+            return -self.velocity_gain * (E22.T @ zd[p:])
+        raise AssertionError(self.stabilizer)
+
+    def dynamics(self, phase, t, z, zd, xs, robot, maneuver, prepared):
+        composite = self.stabilizer == "composite_only" or (
+            self.stabilizer == "composite" and phase == 1
+        )
+        if composite:
+            x_err = jnp.concatenate([z - maneuver.target_state(robot), zd])
+            u = -prepared["F"] @ x_err
+            M, f0, E = _plant(robot, z, zd)
+            return _spd_solve(M, f0 + E @ u), u
+        u_f = self._flexible_input(phase, zd, z, robot, prepared)
+        return _inverse_dynamics(robot, maneuver, self.lambda_e, t, z, zd, xs, u_f)
+
+
+def paper_controller(
+    robot: Robot,
+    stabilizer: str = "composite",
+    t_switch: float = 5.0,
+    *,
+    lambda_e: float = 1.0,
+    Q=None,
+    R=None,
+    Q_f=None,
+    R_f=None,
+    velocity_gain: float = 1.0,
+) -> PaperController:
+    """The paper's controller for ``robot`` with the paper's gains (MODEL.md §6).
+
+    Args:
+        robot: the robot the gains are sized for.
+        stabilizer: ``"none"``, ``"composite"``, ``"composite_only"``, ``"decoupled"``
+            or ``"velocity"`` (see :class:`PaperController`).
+        t_switch: switching time, s (paper: 5 s).
+        lambda_e: triple pole of the inverse controller's error dynamics, 1/s.
+        Q, R: composite weights (diagonal vectors or matrices); default
+            :func:`paper_composite_weights`.
+        Q_f, R_f: decoupled weights; default the paper's.
+        velocity_gain: velocity-feedback gain ``lambda`` (paper: 1).
+
+    Raises:
+        ValueError: unknown stabilizer, or gains of the wrong size or sign.
+    """
+    if stabilizer not in STABILIZERS:
+        raise ValueError(f"stabilizer = {stabilizer!r}; expected one of {STABILIZERS}")
+    q_def, r_def = paper_composite_weights(robot)
+    qf_def, rf_def = paper_decoupled_weights(robot)
+    ctrl = PaperController(
+        stabilizer=stabilizer,
+        lambda_e=lambda_e,
+        t_switch=t_switch,
+        Q=q_def if Q is None else Q,
+        R=r_def if R is None else R,
+        Q_f=qf_def if Q_f is None else Q_f,
+        R_f=rf_def if R_f is None else R_f,
+        velocity_gain=velocity_gain,
+    )
+    ctrl.check(robot, Maneuver.hold(np.zeros(robot.p)), float("inf"))
+    return ctrl
+
+
+def closed_loop_eigenvalues(robot: Robot, controller: PaperController, y_star):
+    """Closed-loop eigenvalues of the LQR designs at ``y_star``: dict name -> (k,) complex."""
+    from ._riccati import lqr
+
+    out = {}
+    A, B = _linearize(robot, jnp.asarray(y_star, float))
+    out["composite"] = lqr(A, B, controller.Q, controller.R).E
+    if robot.nq and robot.n_actuators:
+        model = _decoupled_model(robot, jnp.asarray(y_star, float))
+        out["decoupled"] = lqr(model.A_f, model.B_f, controller.Q_f, controller.R_f).E
+    return out
+

@@ -1,0 +1,33 @@
+"""Shape-annotated aliases used across jaxflex (jaxtyping strings, as in diffrax).
+
+Dimension names: ``n`` generalized coordinates (3 + N + N n_e), ``m`` inputs
+(3 + N + s), ``p`` outputs (3 + N), ``nq`` modal coordinates (N n_e), ``s`` link
+actuators, ``N`` links, ``T`` save times, ``B`` batch.
+"""
+
+from typing import Any
+
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+Scalar = Float[Array, ""]
+ScalarLike = Float[ArrayLike, ""]
+Coordinates = Float[Array, "n"]
+Velocities = Float[Array, "n"]
+Inputs = Float[Array, "m"]
+Outputs = Float[Array, "p"]
+PyTree = Any
+
+__all__ = [
+    "Array",
+    "ArrayLike",
+    "Bool",
+    "Coordinates",
+    "Float",
+    "Inputs",
+    "Int",
+    "Outputs",
+    "PyTree",
+    "Scalar",
+    "ScalarLike",
+    "Velocities",
+]

@@ -1,0 +1,446 @@
+"""Mechanics of the floating platform with flexible links, MODEL.md §1–§4, closed form.
+
+Kinematics. The velocity of the point at arc length ``xi`` of link i is linear in
+``zd`` and in a small function basis of ``xi``:
+
+    r_i'(xi) = (G_0 + xi G_1 + sum_j Phi_j(xi) G_{2+j}) zd,
+
+with ``G_0`` the Jacobian of the link root ``b_i``, ``G_1 = nrm(th_i)`` in the
+``th_i`` column, and ``G_{2+j}`` = ``-q_ij e(th_i)`` in the ``th_i`` column and
+``nrm(th_i)`` in the ``q_ij`` column. The velocity-product (bias) part of the
+acceleration has the same structure, ``a_bias(xi) = c_0 + xi c_1 + sum_j Phi_j c_{2+j}``.
+
+Mass matrix and bias forces. With the link's Gram matrix of inertia integrals
+``W_ab = int rho f_a f_b dxi`` over the basis ``f = (1, xi, Phi_1, ..)``, precomputed
+once (``_modes.modal_integrals``) and scaled by the link's mass and length,
+
+    M = sum_links sum_ab W_ab G_a^T G_b  (+ platform, hubs, payload),
+    h = sum_links sum_ab W_ab G_a^T c_b  (+ hubs, payload),
+
+which is Lagrange's ``(d(M zd)/dz) zd - dT/dz`` for a system of particles
+(``h = sum m J^T Jdot zd``). No quadrature and no autodiff at run time: a few
+thousand floating-point operations for the paper robot. ``tests/_reference.py``
+holds the independent autodiff-of-quadrature formulation this is tested against.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import check_state
+from ._custom_types import Array, Float
+from ._modes import cantilever_roots, modal_integrals, mode_slope
+from ._robot import Robot, validate_robot
+
+__all__ = [
+    "mass_matrix",
+    "bias_forces",
+    "stiffness_matrix",
+    "damping_matrix",
+    "input_matrix",
+    "forward_dynamics",
+    "energy",
+    "momentum",
+    "center_of_mass",
+    "tip_deflections",
+    "arm_points",
+    "payload_position",
+    "output_matrix",
+]
+
+
+def _rot(t):
+    c, s = jnp.cos(t), jnp.sin(t)
+    return jnp.array([[c, -s], [s, c]])
+
+
+def _tip_values(n_modes: int) -> np.ndarray:
+    """``Phi_j(l) = phi_j(1) = 2 (-1)^(j+1)`` for the normalized cantilever modes."""
+    return 2.0 * (-1.0) ** np.arange(n_modes)
+
+
+class _Kinematics(eqx.Module):
+    """Per-body Jacobian and bias coefficients of one configuration (internal)."""
+
+    G: list  # per link: (nb, 2, n) velocity coefficients of the basis
+    c: list  # per link: (nb, 2) bias-acceleration coefficients (None without zd)
+    P: list  # per link: (nb, 2) position coefficients
+    roots_G: list  # per link: (2, n) Jacobian of the link root
+    tip_G: Array  # (2, n) Jacobian of the last tip (payload)
+    tip_c: Array | None
+    tip_P: Array
+
+
+def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
+    n, ne, N = robot.n, robot.n_modes, robot.n_links
+    tips = _tip_values(ne)
+    th0 = z[2]
+    R0 = _rot(th0)
+    d = robot.shoulder
+    # Root of link 1: the shoulder s = r0 + Rot(th0) d.
+    P0 = z[:2] + R0 @ d
+    G0 = jnp.zeros((2, n)).at[0, 0].set(1.0).at[1, 1].set(1.0)
+    G0 = G0.at[:, 2].set(R0 @ jnp.array([-d[1], d[0]]))
+    c0 = None if zd is None else -(zd[2] ** 2) * (R0 @ d)
+
+    Gs, cs, Ps, roots = [], [], [], []
+    for i in range(N):
+        ti = robot.theta_index(i)
+        qs = robot.q_slice(i)
+        th = z[ti]
+        e = jnp.stack([jnp.cos(th), jnp.sin(th)])
+        nr = jnp.stack([-jnp.sin(th), jnp.cos(th)])
+        q = z[qs]
+        G1 = jnp.zeros((2, n)).at[:, ti].set(nr)
+        Gm = jnp.zeros((ne, 2, n))
+        if ne:
+            Gm = Gm.at[:, :, ti].set(-q[:, None] * e[None, :])
+            Gm = Gm.at[np.arange(ne), :, qs.start + np.arange(ne)].set(nr)
+        G = jnp.concatenate([G0[None], G1[None], Gm], axis=0)  # (2 + ne, 2, n)
+        P = jnp.concatenate([P0[None], e[None], q[:, None] * nr[None, :]], axis=0)
+        if zd is not None:
+            w = zd[ti]
+            qd = zd[qs]
+            c1 = -(w**2) * e
+            cm = -2.0 * w * qd[:, None] * e[None, :] - (w**2) * q[:, None] * nr[None, :]
+            c = jnp.concatenate([c0[None], c1[None], cm], axis=0)
+        else:
+            c = None
+        Gs.append(G)
+        cs.append(c)
+        Ps.append(P)
+        roots.append(G0)
+        # Root of the next link = deflected tip POSITION of this one (xi = l).
+        length = robot.link_length[i]
+        coef = jnp.concatenate([jnp.ones(1), length[None], jnp.asarray(tips)])
+        G0 = jnp.tensordot(coef, G, axes=1)
+        P0 = coef @ P
+        c0 = None if c is None else coef @ c
+    return _Kinematics(G=Gs, c=cs, P=Ps, roots_G=roots, tip_G=G0, tip_c=c0, tip_P=P0)
+
+
+def _link_gram(robot: Robot, i: int):
+    """``W_ab = int_0^l rho f_a f_b dxi`` for link i, basis (1, xi, Phi_1, ..), kg·m^k."""
+    g = jnp.asarray(modal_integrals(robot.n_modes))
+    length = robot.link_length[i]
+    scale = jnp.concatenate([jnp.ones(1), length[None], jnp.ones(robot.n_modes)])
+    return robot.link_mass[i] * g * scale[:, None] * scale[None, :]
+
+
+def _mass_and_bias(robot: Robot, z, zd=None):
+    kin = _kinematics(robot, z, zd)
+    n = robot.n
+    M = jnp.zeros((n, n))
+    M = M.at[0, 0].add(robot.platform_mass).at[1, 1].add(robot.platform_mass)
+    M = M.at[2, 2].add(robot.platform_inertia)
+    h = jnp.zeros(n)
+    for i in range(robot.n_links):
+        W = _link_gram(robot, i)
+        G = kin.G[i]
+        M = M + jnp.einsum("ab,aki,bkj->ij", W, G, G)
+        Gr = kin.roots_G[i]
+        M = M + robot.hub_mass[i] * Gr.T @ Gr
+        if zd is not None:
+            h = h + jnp.einsum("ab,aki,bk->i", W, G, kin.c[i])
+            h = h + robot.hub_mass[i] * Gr.T @ kin.c[i][0]
+    M = M + robot.payload_mass * kin.tip_G.T @ kin.tip_G
+    if zd is not None:
+        h = h + robot.payload_mass * kin.tip_G.T @ kin.tip_c
+    return M, h
+
+
+def _mass_matrix(robot, z):
+    return _mass_and_bias(robot, z)[0]
+
+
+def _stiffness_diag(robot: Robot) -> Float[Array, "nq"]:
+    lam4 = jnp.asarray(cantilever_roots(robot.n_modes)) ** 4
+    per_link = robot.EI[:, None] * lam4[None, :] / robot.link_length[:, None] ** 3
+    return per_link.reshape(-1)
+
+
+def _damping_diag(robot: Robot) -> Float[Array, "nq"]:
+    k = _stiffness_diag(robot).reshape(robot.n_links, robot.n_modes)
+    c = 2.0 * robot.damping_ratio[:, None] * jnp.sqrt(k * robot.link_mass[:, None])
+    return c.reshape(-1)
+
+
+def _embed_diag(robot: Robot, diag) -> Array:
+    return jnp.zeros((robot.n, robot.n)).at[robot.p :, robot.p :].set(jnp.diag(diag))
+
+
+def _input_matrix(robot: Robot, z) -> Array:
+    n, p, ne = robot.n, robot.p, robot.n_modes
+    E = jnp.zeros((n, robot.m))
+    E = E.at[0:2, 0:2].set(_rot(z[2]))  # thrust in platform axes
+    E = E.at[2, 2].set(1.0)  # T1 on the platform
+    # Shoulder T2: T2 (dth_1 - dth_0).
+    E = E.at[robot.theta_index(0), 3].add(1.0).at[2, 3].add(-1.0)
+    for i in range(1, robot.n_links):  # joint between tip of link i-1 and link i
+        col = 3 + i
+        E = E.at[robot.theta_index(i), col].add(1.0)
+        E = E.at[robot.theta_index(i - 1), col].add(-1.0)
+        if ne:
+            slope = mode_slope(robot.link_length[i - 1], robot.link_length[i - 1], ne)
+            E = E.at[robot.q_slice(i - 1), col].add(-slope)
+    for k, (link, kind) in enumerate(zip(robot.actuator_link, robot.actuator_kind)):
+        col = p + k
+        length = robot.link_length[link]
+        if kind == "point":
+            E = E.at[robot.theta_index(link), col].add(1.0)
+            if ne:
+                E = E.at[robot.q_slice(link), col].add(
+                    mode_slope(robot.actuator_end[k], length, ne)
+                )
+        elif ne:  # patch: modes only
+            E = E.at[robot.q_slice(link), col].add(
+                mode_slope(robot.actuator_end[k], length, ne)
+                - mode_slope(robot.actuator_start[k], length, ne)
+            )
+    return E
+
+
+def _spd_solve(M, b):
+    """Solve ``M x = b`` for symmetric positive definite ``M`` (Cholesky)."""
+    factor = jax.scipy.linalg.cho_factor(M)
+    return jax.scipy.linalg.cho_solve(factor, b)
+
+
+def _generalized_forces(robot: Robot, z, zd, u) -> Array:
+    """``E u - h - K z - C zd`` and the mass matrix, for one state."""
+    M, h = _mass_and_bias(robot, z, zd)
+    q, qd = z[robot.p :], zd[robot.p :]
+    elastic = jnp.zeros(robot.n).at[robot.p :].set(
+        _stiffness_diag(robot) * q + _damping_diag(robot) * qd
+    )
+    rhs = _input_matrix(robot, z) @ u - h - elastic
+    return M, rhs
+
+
+def _forward_dynamics(robot: Robot, z, zd, u) -> Array:
+    M, rhs = _generalized_forces(robot, z, zd, u)
+    return _spd_solve(M, rhs)
+
+
+def _momentum(robot: Robot, z, zd):
+    kin = _kinematics(robot, z)
+    p_lin = robot.platform_mass * zd[:2]
+    r0 = z[:2]
+    L = robot.platform_mass * (r0[0] * zd[1] - r0[1] * zd[0]) + robot.platform_inertia * zd[2]
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    for i in range(robot.n_links):
+        W = _link_gram(robot, i)
+        V = kin.G[i] @ zd  # (nb, 2) velocity coefficients
+        p_lin = p_lin + W[0] @ V
+        L = L + jnp.sum(W * cross(kin.P[i][:, None, :], V[None, :, :]))
+        vr = kin.roots_G[i] @ zd
+        p_lin = p_lin + robot.hub_mass[i] * vr
+        L = L + robot.hub_mass[i] * cross(kin.P[i][0], vr)
+    vt = kin.tip_G @ zd
+    p_lin = p_lin + robot.payload_mass * vt
+    L = L + robot.payload_mass * cross(kin.tip_P, vt)
+    return p_lin[0], p_lin[1], L
+
+
+def _center_of_mass(robot: Robot, z):
+    kin = _kinematics(robot, z)
+    total = robot.platform_mass + robot.payload_mass
+    moment = robot.platform_mass * z[:2] + robot.payload_mass * kin.tip_P
+    for i in range(robot.n_links):
+        W = _link_gram(robot, i)
+        moment = moment + W[0] @ kin.P[i] + robot.hub_mass[i] * kin.P[i][0]
+        total = total + robot.link_mass[i] + robot.hub_mass[i]
+    return moment / total
+
+
+def _tip_deflections(robot: Robot, z):
+    q = z[robot.p :].reshape(robot.n_links, robot.n_modes)
+    return q @ jnp.asarray(_tip_values(robot.n_modes))
+
+
+def _arm_points(robot: Robot, z, k: int):
+    from ._modes import mode_shape
+
+    kin = _kinematics(robot, z)
+    out = []
+    for i in range(robot.n_links):
+        xi = jnp.linspace(0.0, 1.0, k) * robot.link_length[i]
+        basis = jnp.concatenate(
+            [jnp.ones((k, 1)), xi[:, None], mode_shape(xi, robot.link_length[i], robot.n_modes)],
+            axis=1,
+        )
+        out.append(basis @ kin.P[i])
+    return jnp.stack(out)
+
+
+def _payload_position(robot: Robot, z):
+    return _kinematics(robot, z).tip_P
+
+
+# ----------------------------------------------------------------- public API
+# Each public function validates what it can (shapes always; values when concrete),
+# then calls a jitted pure core. Inside a user's jit/vmap/grad the checks see
+# tracers and only the shape checks run.
+
+
+def _entry(robot, **state):
+    if not isinstance(robot, Robot):
+        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    validate_robot(robot)
+    check_state(robot, **state)
+
+
+_jit_mass_and_bias = eqx.filter_jit(_mass_and_bias)
+
+
+def mass_matrix(robot: Robot, z) -> Float[Array, "n n"]:
+    """Mass matrix ``M(z) = d²T/dzd²`` (kg, kg m, kg m² by block), symmetric positive definite.
+
+    Args:
+        robot: the robot.
+        z: generalized coordinates, shape (n,) (m, rad, m for modal coordinates).
+
+    Returns:
+        ``M``, shape (n, n).
+
+    Raises:
+        ValueError: wrong shape or a non-finite value in ``z``.
+    """
+    _entry(robot, z=z)
+    return _jit_mass_and_bias(robot, jnp.asarray(z, float))[0]
+
+
+def bias_forces(robot: Robot, z, zd) -> Float[Array, "n"]:
+    """Velocity-product forces ``h(z, zd) = (d(M zd)/dz) zd - dT/dz`` (N, N m), shape (n,)."""
+    _entry(robot, z=z, zd=zd)
+    return _jit_mass_and_bias(robot, jnp.asarray(z, float), jnp.asarray(zd, float))[1]
+
+
+@eqx.filter_jit
+def _stiffness_jit(robot):
+    return _embed_diag(robot, _stiffness_diag(robot))
+
+
+def stiffness_matrix(robot: Robot) -> Float[Array, "n n"]:
+    """Stiffness ``K = [[0, 0], [0, K1]]``, ``K1 = diag(EI lam_j^4 / l^3)`` (N/m), (n, n)."""
+    _entry(robot)
+    return _stiffness_jit(robot)
+
+
+@eqx.filter_jit
+def _damping_jit(robot):
+    return _embed_diag(robot, _damping_diag(robot))
+
+
+def damping_matrix(robot: Robot) -> Float[Array, "n n"]:
+    """Modal damping ``C``: ``2 zeta_i sqrt(K1_jj m_i)`` on the modal coordinates (N s/m).
+
+    The modal damping ratio ``zeta_i`` is relative to each mode of the clamped–free
+    link (modal mass ``int rho Phi_j^2 = m_i``). Zero unless the robot asks for it.
+    """
+    _entry(robot)
+    return _damping_jit(robot)
+
+
+_input_matrix_jit = eqx.filter_jit(_input_matrix)
+
+
+def input_matrix(robot: Robot, z) -> Float[Array, "n m"]:
+    """Control influence matrix ``E(z)`` of MODEL.md §4 (depends on ``th_0`` only), (n, m)."""
+    _entry(robot, z=z)
+    return _input_matrix_jit(robot, jnp.asarray(z, float))
+
+
+_forward_dynamics_jit = eqx.filter_jit(_forward_dynamics)
+
+
+def forward_dynamics(robot: Robot, z, zd, u) -> Float[Array, "n"]:
+    """Accelerations ``zdd = M^-1 (E u - h - K z - C zd)``.
+
+    Args:
+        robot: the robot.
+        z, zd: coordinates and velocities, shape (n,).
+        u: inputs ``(Fx, Fy, T1, T2.., link actuators)``, shape (m,) (N, N m).
+
+    Returns:
+        ``zdd``, shape (n,).
+    """
+    _entry(robot, z=z, zd=zd, u=u)
+    return _forward_dynamics_jit(
+        robot, jnp.asarray(z, float), jnp.asarray(zd, float), jnp.asarray(u, float)
+    )
+
+
+@eqx.filter_jit
+def _energy(robot, z, zd):
+    M = _mass_matrix(robot, z)
+    q = z[robot.p :]
+    return 0.5 * zd @ M @ zd, 0.5 * q @ (_stiffness_diag(robot) * q)
+
+
+def energy(robot: Robot, z, zd) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """Kinetic and potential (elastic) energy ``(T, V)``, J."""
+    _entry(robot, z=z, zd=zd)
+    return _energy(robot, jnp.asarray(z, float), jnp.asarray(zd, float))
+
+
+_momentum_jit = eqx.filter_jit(_momentum)
+
+
+def momentum(robot: Robot, z, zd):
+    """Linear momentum ``(px, py)`` (kg m/s) and angular momentum about the origin (kg m²/s).
+
+    Returns:
+        ``(px, py, L)``, three scalars.
+    """
+    _entry(robot, z=z, zd=zd)
+    return _momentum_jit(robot, jnp.asarray(z, float), jnp.asarray(zd, float))
+
+
+_com_jit = eqx.filter_jit(_center_of_mass)
+
+
+def center_of_mass(robot: Robot, z) -> Float[Array, "2"]:
+    """Centre of mass of the whole system in the inertial frame, m, shape (2,)."""
+    _entry(robot, z=z)
+    return _com_jit(robot, jnp.asarray(z, float))
+
+
+_tip_jit = eqx.filter_jit(_tip_deflections)
+
+
+def tip_deflections(robot: Robot, z) -> Float[Array, "N"]:
+    """Tip deflection ``w_i(l_i)`` of each link, m, shape (N,)."""
+    _entry(robot, z=z)
+    return _tip_jit(robot, jnp.asarray(z, float))
+
+
+_arm_jit = eqx.filter_jit(_arm_points)
+
+
+def arm_points(robot: Robot, z, k: int = 21) -> Float[Array, "N k 2"]:
+    """``k`` points along each deformed link (root to tip) in the inertial frame, m."""
+    _entry(robot, z=z)
+    if not isinstance(k, (int, np.integer)) or k < 2:
+        raise ValueError(f"k = {k!r}; expected an integer >= 2")
+    return _arm_jit(robot, jnp.asarray(z, float), int(k))
+
+
+_payload_jit = eqx.filter_jit(_payload_position)
+
+
+def payload_position(robot: Robot, z) -> Float[Array, "2"]:
+    """Inertial position of the payload (tip of the last link), m, shape (2,)."""
+    _entry(robot, z=z)
+    return _payload_jit(robot, jnp.asarray(z, float))
+
+
+def output_matrix(robot: Robot) -> Float[Array, "p n"]:
+    """``C0``: picks the outputs ``y = (x0, y0, th_0 .. th_N)`` out of ``z``, (p, n)."""
+    return jnp.eye(robot.p, robot.n)

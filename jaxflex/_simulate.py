@@ -1,0 +1,413 @@
+"""The simulation driver: closed-loop (or open-loop) integration with diffrax.
+
+The ODE state is ``(z, zd, xs, J)``: coordinates, velocities, the integral of the
+tracking error ``xs' = y - y_r`` (the inverse controller's integral state) and the
+running cost ``J' = running_cost(t, z, zd, u, y_r)`` integrated inside the ODE, so
+that a loss built on it is a smooth function of the switching time.
+
+A two-phase controller (switch at ``t_s``) is integrated as two solves joined at
+``t_s``: the discontinuity is never stepped over and ``d/dt_s`` is exact. Save
+times are clipped into each phase's interval and the two records merged, which
+keeps every shape static when ``t_s`` is a traced (tuned) value.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import check_finite, is_concrete
+from ._controllers import AbstractController, OpenLoop
+from ._custom_types import Array, Float, Int
+from ._maneuver import Maneuver, reference
+from ._mechanics import _input_matrix, _mass_matrix, _spd_solve, _tip_deflections
+from ._robot import Robot, validate_robot
+
+__all__ = ["SimulationError", "Status", "Trajectory", "simulate", "simulate_batch", "status_message"]
+
+
+class Status(enum.IntEnum):
+    """Outcome of one simulation (one sample of a batch)."""
+
+    OK = 0
+    MAX_STEPS = 1  # the step limit was reached before t_final
+    NONFINITE = 2  # the state became NaN or inf
+    SINGULAR = 3  # the inverse controller's decoupling matrix D became singular
+    SOLVER_FAILED = 4  # any other diffrax failure (e.g. step size underflow)
+
+
+_MESSAGES = {
+    Status.OK: "ok",
+    Status.MAX_STEPS: "step limit (max_steps) reached before t_final; raise max_steps or "
+    "loosen rtol/atol",
+    Status.NONFINITE: "the state became non-finite (NaN or inf): the closed loop diverged",
+    Status.SINGULAR: "the decoupling matrix D = C0 M^-1 E1 of the inverse controller became "
+    "singular (condition number > 1e12)",
+    Status.SOLVER_FAILED: "the ODE solver failed (step size underflow or solver breakdown)",
+}
+
+
+def status_message(code) -> str:
+    """Readable reason for a :class:`Status` code."""
+    return _MESSAGES[Status(int(code))]
+
+
+class SimulationError(RuntimeError):
+    """A single (unbatched) simulation did not reach ``t_final`` cleanly."""
+
+
+class Trajectory(eqx.Module):
+    """A simulated maneuver, sampled at ``ts``.
+
+    Attributes:
+        ts: save times, s, (T,).
+        z, zd: coordinates and velocities, (T, n).
+        xs: integral state of the inverse controller, (T, p).
+        u: inputs applied, (T, m) (N, N m).
+        y, y_ref: outputs and their reference, (T, p) (m, rad).
+        tip_deflection: ``w_i(l_i)`` per link, (T, N), m.
+        cost: the running cost integrated to ``t_final`` (0 without ``running_cost``).
+        status: a :class:`Status` code (int); 0 = ok.
+        num_steps: accepted + rejected solver steps, all phases.
+        num_rejected: rejected steps.
+        t_switch: the switching time used, s (NaN for single-phase laws).
+    """
+
+    ts: Float[Array, "T"]
+    z: Float[Array, "T n"]
+    zd: Float[Array, "T n"]
+    xs: Float[Array, "T p"]
+    u: Float[Array, "T m"]
+    y: Float[Array, "T p"]
+    y_ref: Float[Array, "T p"]
+    tip_deflection: Float[Array, "T N"]
+    cost: Float[Array, ""]
+    status: Int[Array, ""]
+    num_steps: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+    t_switch: Float[Array, ""]
+
+    @property
+    def ok(self):
+        """True where the simulation succeeded."""
+        return self.status == Status.OK
+
+    @property
+    def tracking_error(self) -> Float[Array, "T p"]:
+        """``y - y_ref``, (T, p)."""
+        return self.y - self.y_ref
+
+
+def _vector_field(controller, robot, maneuver, prepared, running_cost, phase):
+    def f(t, state, args):
+        z, zd, xs, _ = state
+        zdd, u = controller.dynamics(phase, t, z, zd, xs, robot, maneuver, prepared)
+        y_r = reference(maneuver, t)[0]
+        dJ = jnp.zeros(()) if running_cost is None else running_cost(t, z, zd, u, y_r)
+        return zd, zdd, z[: robot.p] - y_r, jnp.asarray(dJ, dtype=jnp.float64)
+
+    return f
+
+
+def _solve(vf, solver, t0, t1, state0, save_ts, rtol, atol, dt0, max_steps, adjoint):
+    if dt0 is None:
+        controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    else:
+        controller = diffrax.ConstantStepSize()
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(vf),
+        solver,
+        t0,
+        t1,
+        dt0,
+        state0,
+        saveat=diffrax.SaveAt(ts=save_ts, t1=True),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=False,
+    )
+
+
+def _status_of(sol) -> Array:
+    res = sol.result
+    return jnp.where(
+        res == diffrax.RESULTS.successful,
+        Status.OK,
+        jnp.where(res == diffrax.RESULTS.max_steps_reached, Status.MAX_STEPS, Status.SOLVER_FAILED),
+    )
+
+
+def _simulate(
+    robot: Robot,
+    maneuver: Maneuver,
+    controller: AbstractController,
+    t_final: float,
+    ts,
+    solver,
+    rtol,
+    atol,
+    dt0,
+    max_steps,
+    adjoint,
+    running_cost,
+) -> Trajectory:
+    """Pure single-sample simulation (jit/vmap/grad friendly)."""
+    p = robot.p
+    prepared = controller.prepare(robot, maneuver)
+    z0, zd0 = maneuver.initial_state(robot)
+    state0 = (z0, zd0, jnp.zeros(p), jnp.zeros(()))
+    t_s = controller.switch_time()
+    args = (solver, rtol, atol, dt0, max_steps, adjoint)
+
+    if t_s is None:
+        vf = _vector_field(controller, robot, maneuver, prepared, running_cost, 0)
+        sol = _solve(vf, solver, 0.0, t_final, state0, ts, *args[1:])
+        states = jax.tree.map(lambda x: x[:-1], sol.ys)
+        final = jax.tree.map(lambda x: x[-1], sol.ys)
+        status = _status_of(sol)
+        n_steps = sol.stats["num_steps"]
+        n_rej = sol.stats["num_rejected_steps"]
+        phase_of = jnp.zeros(ts.shape, dtype=bool)
+        t_s_out = jnp.nan
+    else:
+        t_s = jnp.asarray(t_s, dtype=jnp.float64)
+        vf0 = _vector_field(controller, robot, maneuver, prepared, running_cost, 0)
+        vf1 = _vector_field(controller, robot, maneuver, prepared, running_cost, 1)
+        sol0 = _solve(vf0, solver, 0.0, t_s, state0, jnp.clip(ts, 0.0, t_s), *args[1:])
+        mid = jax.tree.map(lambda x: x[-1], sol0.ys)
+        sol1 = _solve(vf1, solver, t_s, t_final, mid, jnp.clip(ts, t_s, t_final), *args[1:])
+        phase_of = ts > t_s
+        states = jax.tree.map(
+            lambda a, b: jnp.where(
+                phase_of.reshape((-1,) + (1,) * (a.ndim - 1)), b[:-1], a[:-1]
+            ),
+            sol0.ys,
+            sol1.ys,
+        )
+        final = jax.tree.map(lambda x: x[-1], sol1.ys)
+        s0, s1 = _status_of(sol0), _status_of(sol1)
+        status = jnp.where(s0 != Status.OK, s0, s1)
+        n_steps = sol0.stats["num_steps"] + sol1.stats["num_steps"]
+        n_rej = sol0.stats["num_rejected_steps"] + sol1.stats["num_rejected_steps"]
+        t_s_out = t_s
+
+    z, zd, xs, _ = states
+    J = final[3]
+
+    def at_save(t, zi, zdi, xsi, ph):
+        _, u0 = controller.dynamics(0, t, zi, zdi, xsi, robot, maneuver, prepared)
+        if t_s is None:
+            u = u0
+        else:
+            _, u1 = controller.dynamics(1, t, zi, zdi, xsi, robot, maneuver, prepared)
+            u = jnp.where(ph, u1, u0)
+        # Decoupling matrix D = C0 M^-1 E1, for the singularity diagnosis.
+        D = _spd_solve(_mass_matrix(robot, zi), _input_matrix(robot, zi)[:, :p])[:p]
+        return u, reference(maneuver, t)[0], jnp.linalg.cond(D)
+
+    u, y_ref, cond = jax.vmap(at_save)(ts, z, zd, xs, phase_of)
+    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(zd)) & jnp.isfinite(J)
+    uses_inverse = not isinstance(controller, OpenLoop)
+    singular = jnp.any(~(cond < 1e12)) if uses_inverse else jnp.array(False)
+    status = jnp.where(
+        status != Status.OK,
+        status,
+        jnp.where(~finite, Status.NONFINITE, jnp.where(singular, Status.SINGULAR, Status.OK)),
+    )
+    return Trajectory(
+        ts=ts,
+        z=z,
+        zd=zd,
+        xs=xs,
+        u=u,
+        y=z[:, :p],
+        y_ref=y_ref,
+        tip_deflection=jax.vmap(lambda zi: _tip_deflections(robot, zi))(z),
+        cost=J,
+        status=status.astype(jnp.int32),
+        num_steps=n_steps,
+        num_rejected=n_rej,
+        t_switch=jnp.asarray(t_s_out, dtype=jnp.float64),
+    )
+
+
+_simulate_jit = eqx.filter_jit(_simulate)
+
+
+def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol, dt0,
+                    max_steps):
+    """Validate everything before any integration; return (maneuver, controller, ts)."""
+    if not isinstance(robot, Robot):
+        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    validate_robot(robot)
+    if isinstance(maneuver, tuple):
+        if len(maneuver) != 2:
+            raise ValueError("initial state must be a Maneuver or a tuple (z0, zd0)")
+        z0, zd0 = (jnp.asarray(x, dtype=jnp.float64) for x in maneuver)
+        if z0.shape != (robot.n,):
+            raise ValueError(f"z0 has shape {z0.shape}, expected ({robot.n},)")
+        maneuver = Maneuver.hold(z0[: robot.p], q0=z0[robot.p :], zd0=zd0)
+    if not isinstance(maneuver, Maneuver):
+        raise ValueError(f"maneuver = {maneuver!r}; expected a jaxflex.Maneuver or (z0, zd0)")
+    maneuver.check(robot)
+    if callable(controller) and not isinstance(controller, AbstractController):
+        controller = OpenLoop(controller)
+    if not isinstance(controller, AbstractController):
+        raise ValueError(
+            f"controller = {controller!r}; expected a jaxflex controller or a function "
+            "u = f(t, z, zd)"
+        )
+    if not (isinstance(t_final, (int, float, np.floating, np.integer)) and t_final > 0):
+        raise ValueError(f"t_final = {t_final!r}; expected a positive number of seconds")
+    t_final = float(t_final)
+    controller.check(robot, maneuver, t_final)
+    if ts is None:
+        if not isinstance(n_save, (int, np.integer)) or n_save < 2:
+            raise ValueError(f"n_save = {n_save!r}; expected an integer >= 2")
+        ts = jnp.linspace(0.0, t_final, int(n_save))
+    else:
+        ts = jnp.asarray(ts, dtype=jnp.float64)
+        check_finite("ts", ts)
+        if ts.ndim != 1 or ts.size < 1:
+            raise ValueError(f"ts has shape {ts.shape}; expected a 1-D array of save times")
+        tn = np.asarray(ts)
+        if tn.min() < 0 or tn.max() > t_final or np.any(np.diff(tn) < 0):
+            raise ValueError(
+                f"ts must be non-decreasing within [0, t_final = {t_final}] s; "
+                f"got min {tn.min()}, max {tn.max()}"
+            )
+    for name, value in (("rtol", rtol), ("atol", atol)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} = {value!r}; expected a positive tolerance")
+    if dt0 is not None and not (np.isfinite(dt0) and 0 < dt0 <= t_final):
+        raise ValueError(f"dt = {dt0!r}; expected 0 < dt <= t_final = {t_final} s")
+    if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps = {max_steps!r}; expected a positive integer")
+    return maneuver, controller, ts, t_final
+
+
+def simulate(
+    robot: Robot,
+    maneuver: Maneuver | tuple,
+    controller: AbstractController | Callable,
+    t_final: float,
+    *,
+    n_save: int = 201,
+    ts=None,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
+    dt: float | None = None,
+    max_steps: int = 100_000,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    running_cost: Callable | None = None,
+    throw: bool = True,
+) -> Trajectory:
+    """Simulate one maneuver of ``robot`` under ``controller`` from 0 to ``t_final`` s.
+
+    Args:
+        robot: the robot.
+        maneuver: a :class:`Maneuver` (initial state, target, reference duration) or a
+            tuple ``(z0, zd0)`` of initial coordinates and velocities (held target).
+        controller: a controller (e.g. :func:`paper_controller`) or a pure function
+            ``u = f(t, z, zd)`` returning the (m,) inputs (open loop / state feedback).
+        t_final: end time, s.
+        n_save: number of equally spaced save times in ``[0, t_final]``.
+        ts: explicit save times (overrides ``n_save``), non-decreasing, in ``[0, t_final]``.
+        solver: a diffrax solver; default ``diffrax.Tsit5()``.
+        rtol, atol: tolerances of the adaptive step-size controller.
+        dt: a fixed step, s (uses ``diffrax.ConstantStepSize``; ``rtol``/``atol`` unused).
+        max_steps: step limit per phase.
+        adjoint: a diffrax adjoint for gradients; default ``RecursiveCheckpointAdjoint``.
+        running_cost: optional ``c(t, z, zd, u, y_ref) -> scalar`` integrated as an extra
+            state; its integral is ``Trajectory.cost``.
+        throw: raise :class:`SimulationError` if the solve fails (ignored inside a
+            caller's ``jit``/``vmap``; use ``Trajectory.status`` there).
+
+    Returns:
+        A :class:`Trajectory`.
+
+    Raises:
+        ValueError: any malformed input (before integration starts).
+        SimulationError: the solve failed and ``throw`` is set.
+    """
+    maneuver, controller, ts, t_final = _prepare_inputs(
+        robot, maneuver, controller, t_final, n_save, ts, rtol, atol, dt, max_steps
+    )
+    solver = diffrax.Tsit5() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    traj = _simulate_jit(
+        robot, maneuver, controller, t_final, ts, solver, rtol, atol, dt, int(max_steps),
+        adjoint, running_cost,
+    )
+    if throw and is_concrete(traj.status) and int(traj.status) != Status.OK:
+        raise SimulationError(f"simulation failed: {status_message(traj.status)}")
+    return traj
+
+
+def simulate_batch(
+    robot: Robot,
+    maneuvers: Maneuver,
+    controller: AbstractController | Callable,
+    t_final: float,
+    *,
+    robot_axis: Any = None,
+    controller_axis: Any = None,
+    **kwargs,
+) -> Trajectory:
+    """Simulate a batch of maneuvers with ``jax.vmap``; never raises for one sample.
+
+    Args:
+        robot: one robot, or a batch of robots (leaves with a leading batch axis)
+            when ``robot_axis=0``.
+        maneuvers: a :class:`Maneuver` whose leaves carry a leading batch axis (B,).
+        controller: one controller, or batched when ``controller_axis=0``.
+        t_final: end time, s.
+        **kwargs: as for :func:`simulate` (``n_save``, ``ts``, ``solver``, ...).
+
+    Returns:
+        A :class:`Trajectory` whose leaves have a leading axis (B,); look at
+        ``status`` per sample (:func:`status_message` explains each code).
+    """
+    kwargs = dict(kwargs)
+    kwargs.pop("throw", None)
+    # Validate the shapes and values of one sample before compiling the batch.
+    first = jax.tree.map(lambda x: x[0], maneuvers)
+    sample_robot = robot if robot_axis is None else jax.tree.map(lambda x: x[0], robot)
+    sample_ctrl = controller if controller_axis is None else jax.tree.map(
+        lambda x: x[0], controller
+    )
+    _, sample_ctrl, ts, t_final = _prepare_inputs(
+        sample_robot, first, sample_ctrl, t_final, kwargs.get("n_save", 201), kwargs.get("ts"),
+        kwargs.get("rtol", 1e-7), kwargs.get("atol", 1e-9), kwargs.get("dt"),
+        kwargs.get("max_steps", 100_000),
+    )
+    if controller_axis is None:
+        controller = sample_ctrl
+    solver = kwargs.get("solver") or diffrax.Tsit5()
+    adjoint = kwargs.get("adjoint") or diffrax.RecursiveCheckpointAdjoint()
+    return _batch_jit(
+        robot, maneuvers, controller, t_final, ts, solver, kwargs.get("rtol", 1e-7),
+        kwargs.get("atol", 1e-9), kwargs.get("dt"), int(kwargs.get("max_steps", 100_000)),
+        adjoint, kwargs.get("running_cost"), robot_axis, controller_axis,
+    )
+
+
+@eqx.filter_jit
+def _batch_jit(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
+               adjoint, running_cost, robot_axis, controller_axis):
+    def one(r, m, c):
+        return _simulate(r, m, c, t_final, ts, solver, rtol, atol, dt, max_steps, adjoint,
+                         running_cost)
+
+    return eqx.filter_vmap(one, in_axes=(robot_axis, 0, controller_axis))(
+        robot, maneuvers, controller
+    )
