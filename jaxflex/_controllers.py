@@ -5,12 +5,16 @@ array leaf (``lambda_e``, ``Q``, ``R``, ``Q_f``, ``R_f``, ``velocity_gain``,
 ``t_switch``); only the stabilizer kind is static. Before integrating, the driver
 calls :meth:`AbstractController.prepare` once (the LQR gains are solved there, in
 JAX, so gradients flow from the closed loop into ``Q`` and ``R``), then
-:meth:`AbstractController.dynamics` at every right-hand-side evaluation.
+:meth:`AbstractController.control` at every right-hand-side evaluation.
 
-The right-hand side shares one Cholesky factorization of ``M`` between the
-inverse controller and the plant: with ``sol = M^-1 [f0, E1]``,
-``a = C0 sol_0``, ``D = C0 sol_1`` and the closed-loop acceleration is
-``zdd = sol_0 + sol_1 u_r``, so no second solve is needed.
+The right-hand side solves the plant once, ``S = M^-1 [f0, E]`` (one Cholesky,
+``1 + m`` right-hand sides), and every law reads what it needs from it: the
+inverse controller's ``a = C0 (S_0 + S_E2 u_f)`` and ``D = C0 S_E1``, and the
+closed-loop acceleration ``zdd = S_0 + S_E u`` for any ``u``: no second solve.
+
+The phase (0 before the switch, 1 after) is a traced 0/1 flag, not a Python
+branch: the right-hand side is traced and compiled once for both phases, which
+halves the compile time of a switched run.
 """
 
 from __future__ import annotations
@@ -37,6 +41,10 @@ from ._robot import Robot
 
 __all__ = [
     "AbstractController",
+    "Plant",
+    "closed_loop",
+    "inverse_control",
+    "solve_plant",
     "OpenLoop",
     "PaperController",
     "STABILIZERS",
@@ -49,6 +57,29 @@ STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
 
 def _f64(x):
     return jnp.asarray(x, dtype=jnp.float64)
+
+
+class Plant(eqx.Module):
+    """The plant solved at one state: ``S0 = M^-1 f0`` and ``SE = M^-1 E`` (internal)."""
+
+    S0: Float[Array, " n"]
+    SE: Float[Array, "n m"]
+    E: Float[Array, "n m"]
+
+    def acceleration(self, u):
+        """``zdd = M^-1 (f0 + E u)``."""
+        return self.S0 + self.SE @ u
+
+
+def solve_plant(robot: Robot, z, zd) -> Plant:
+    """``Plant`` at ``(z, zd)``, with ``f0 = -h - K q - C qd`` the unforced force."""
+    M, h = _mass_and_bias(robot, z, zd)
+    p = robot.p
+    elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
+    f0 = -h - jnp.concatenate([jnp.zeros(p), elastic])
+    E = _input_matrix(robot, z)
+    S = _spd_solve(M, jnp.concatenate([f0[:, None], E], axis=1))
+    return Plant(S0=S[:, 0], SE=S[:, 1:], E=E)
 
 
 class AbstractController(eqx.Module):
@@ -65,24 +96,35 @@ class AbstractController(eqx.Module):
         """Gains computed once per simulation (differentiable); any pytree."""
 
     @abc.abstractmethod
-    def dynamics(self, phase: int, t, z, zd, xs, robot: Robot, maneuver: Maneuver, prepared):
-        """Closed-loop ``(zdd, u)`` at one state; ``xs`` is the integral of ``y - y_r``."""
+    def control(self, phase, t, z, zd, xs, robot: Robot, maneuver: Maneuver, prepared,
+                plant: Plant):
+        """The inputs ``u`` (m,) at one state.
+
+        Args:
+            phase: 0.0 before the switch, 1.0 after (a traced scalar).
+            t: time, s. z, zd: state. xs: integral of ``y - y_r``, (p,).
+            robot, maneuver: the problem. prepared: what :meth:`prepare` returned.
+            plant: the plant solved at this state (:class:`Plant`).
+        """
 
     def switch_time(self):
         """``t_s`` in s, or ``None`` for a single-phase law."""
         return None
 
+    @property
+    def uses_inverse(self) -> bool:
+        """Whether the law inverts the decoupling matrix D (then its health is checked)."""
+        return True
+
     def check(self, robot: Robot, maneuver: Maneuver, t_final: float) -> None:
         """Raise ``ValueError`` for gains or sizes that do not fit ``robot``."""
 
 
-def _plant(robot: Robot, z, zd):
-    """``(M, f0, E)`` with ``f0 = -h - K q - C qd`` (the unforced generalized force)."""
-    M, h = _mass_and_bias(robot, z, zd)
-    p = robot.p
-    elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
-    f0 = (-h).at[p:].add(-elastic)
-    return M, f0, _input_matrix(robot, z)
+def closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared):
+    """``(zdd, u)`` of the closed loop at one state (one plant solve)."""
+    plant = solve_plant(robot, z, zd)
+    u = controller.control(phase, t, z, zd, xs, robot, maneuver, prepared, plant)
+    return plant.acceleration(u), u
 
 
 class OpenLoop(AbstractController):
@@ -93,29 +135,35 @@ class OpenLoop(AbstractController):
 
     fn: Callable
 
+    @property
+    def uses_inverse(self) -> bool:
+        return False
+
     def prepare(self, robot, maneuver):
         return None
 
-    def dynamics(self, phase, t, z, zd, xs, robot, maneuver, prepared):
+    def control(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
         u = jnp.asarray(self.fn(t, z, zd), dtype=jnp.float64)
-        M, f0, E = _plant(robot, z, zd)
-        return _spd_solve(M, f0 + E @ u), u
+        if u.shape != (robot.m,):
+            raise ValueError(f"the input law returned shape {u.shape}; expected ({robot.m},)")
+        return u
 
 
-def _inverse_dynamics(robot, maneuver, lambda_e, t, z, zd, xs, u_f):
-    """Inverse (feedback-linearizing) controller, MODEL.md eq. 4–6, and the plant."""
+def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant: Plant):
+    """Inverse (feedback-linearizing) controller, MODEL.md eq. 4–6: ``u = (u_r, u_f)``.
+
+    ``u_r = D^-1 (v - a)`` with ``a = C0 M^-1 (f0 + E2 u_f)``, ``D = C0 M^-1 E1`` and
+    ``v = y_r'' - 3 lam e' - 3 lam² e - lam³ xs`` (triple pole at ``-lam_e``).
+    """
     p = robot.p
-    M, f0, E = _plant(robot, z, zd)
-    E1, E2 = E[:, :p], E[:, p:]
-    sol = _spd_solve(M, jnp.concatenate([(f0 + E2 @ u_f)[:, None], E1], axis=1))
-    a, D = sol[:p, 0], sol[:p, 1:]
+    a = plant.S0[:p] + plant.SE[:p, p:] @ u_f
+    D = plant.SE[:p, :p]
     y_r, yd_r, ydd_r = reference(maneuver, t)
     e, ed = z[:p] - y_r, zd[:p] - yd_r
     lam = lambda_e
     v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
     u_r = jnp.linalg.solve(D, v - a)
-    zdd = sol[:, 0] + sol[:, 1:] @ u_r
-    return zdd, jnp.concatenate([u_r, u_f])
+    return jnp.concatenate([u_r, u_f])
 
 
 def paper_composite_weights(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
@@ -206,6 +254,10 @@ class PaperController(AbstractController):
             raise ValueError(f"stabilizer = {self.stabilizer!r}; expected one of {STABILIZERS}")
 
     # --------------------------------------------------------------- interface
+    @property
+    def uses_inverse(self) -> bool:
+        return self.stabilizer != "composite_only"
+
     def switch_time(self):
         if self.stabilizer in ("none", "composite_only"):
             return None
@@ -252,28 +304,24 @@ class PaperController(AbstractController):
             gains["K_f"] = lqr(model.A_f, model.B_f, self.Q_f, self.R_f, eigenvalues=False).K
         return gains
 
-    def _flexible_input(self, phase, zd, z, robot, prepared):
+    def control(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
         p = robot.p
-        if phase == 0 or self.stabilizer == "none":
-            return jnp.zeros(robot.n_actuators)
-        if self.stabilizer == "decoupled":
-            return -prepared["K_f"] @ jnp.concatenate([z[p:], zd[p:]])
-        if self.stabilizer == "velocity":
-            E22 = _input_matrix(robot, z)[p:, p:]
-            return -self.velocity_gain * (E22.T @ zd[p:])
-        raise AssertionError(self.stabilizer)
-
-    def dynamics(self, phase, t, z, zd, xs, robot, maneuver, prepared):
-        composite = self.stabilizer == "composite_only" or (
-            self.stabilizer == "composite" and phase == 1
-        )
-        if composite:
+        kind = self.stabilizer
+        if kind in ("composite", "composite_only"):
             x_err = jnp.concatenate([z - maneuver.target_state(robot), zd])
-            u = -prepared["F"] @ x_err
-            M, f0, E = _plant(robot, z, zd)
-            return _spd_solve(M, f0 + E @ u), u
-        u_f = self._flexible_input(phase, zd, z, robot, prepared)
-        return _inverse_dynamics(robot, maneuver, self.lambda_e, t, z, zd, xs, u_f)
+            u_lqr = -prepared["F"] @ x_err
+            if kind == "composite_only":
+                return u_lqr
+            u_inv = inverse_control(robot, maneuver, self.lambda_e, t, z, zd, xs,
+                                    jnp.zeros(robot.n_actuators), plant)
+            return jnp.where(phase > 0.5, u_lqr, u_inv)
+        if kind == "none":
+            u_f = jnp.zeros(robot.n_actuators)
+        elif kind == "decoupled":
+            u_f = phase * (-prepared["K_f"] @ jnp.concatenate([z[p:], zd[p:]]))
+        else:  # velocity feedback, u_f = -lambda E22^T q'
+            u_f = phase * (-self.velocity_gain * (plant.E[p:, p:].T @ zd[p:]))
+        return inverse_control(robot, maneuver, self.lambda_e, t, z, zd, xs, u_f, plant)
 
 
 def paper_controller(

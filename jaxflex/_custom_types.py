@@ -11,10 +11,10 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 Scalar = Float[Array, ""]
 ScalarLike = Float[ArrayLike, ""]
-Coordinates = Float[Array, "n"]
-Velocities = Float[Array, "n"]
-Inputs = Float[Array, "m"]
-Outputs = Float[Array, "p"]
+Coordinates = Float[Array, " n"]
+Velocities = Float[Array, " n"]
+Inputs = Float[Array, " m"]
+Outputs = Float[Array, " p"]
 PyTree = Any
 
 __all__ = [

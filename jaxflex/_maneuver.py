@@ -43,11 +43,11 @@ class Maneuver(eqx.Module):
         zd0: initial velocities, shape (n,); ``None`` = at rest.
     """
 
-    y0: Float[Array, "p"] = eqx.field(converter=_f64)
-    y_target: Float[Array, "p"] = eqx.field(converter=_f64)
+    y0: Float[Array, " p"] = eqx.field(converter=_f64)
+    y_target: Float[Array, " p"] = eqx.field(converter=_f64)
     tau: Float[Array, ""] = eqx.field(converter=_f64, default=5.0)
-    q0: Float[Array, "nq"] | None = eqx.field(converter=_f64, default=None)
-    zd0: Float[Array, "n"] | None = eqx.field(converter=_f64, default=None)
+    q0: Float[Array, " nq"] | None = eqx.field(converter=_f64, default=None)
+    zd0: Float[Array, " n"] | None = eqx.field(converter=_f64, default=None)
 
     def __check_init__(self):
         check_finite("y0", self.y0)
@@ -79,14 +79,14 @@ class Maneuver(eqx.Module):
         """Stay at ``y`` (target = start), e.g. to regulate an initial deflection ``q0``."""
         return cls(y0=y, y_target=y, tau=tau, q0=q0, zd0=zd0)
 
-    def initial_state(self, robot) -> tuple[Float[Array, "n"], Float[Array, "n"]]:
+    def initial_state(self, robot) -> tuple[Float[Array, " n"], Float[Array, " n"]]:
         """``(z0, zd0)`` for ``robot``; raises ``ValueError`` if sizes do not match it."""
         self.check(robot)
         q0 = jnp.zeros(robot.nq) if self.q0 is None else self.q0
         zd0 = jnp.zeros(robot.n) if self.zd0 is None else self.zd0
         return jnp.concatenate([self.y0, q0]), zd0
 
-    def target_state(self, robot) -> Float[Array, "n"]:
+    def target_state(self, robot) -> Float[Array, " n"]:
         """``z* = (y*, q = 0)``."""
         return jnp.concatenate([self.y_target, jnp.zeros(robot.nq)])
 

@@ -74,7 +74,15 @@ class _Kinematics(eqx.Module):
     tip_P: Array
 
 
+def _onehot(n: int, i) -> np.ndarray:
+    v = np.zeros(n)
+    v[i] = 1.0
+    return v
+
+
 def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
+    # Built from broadcasts against constant one-hot patterns rather than scatters
+    # (``.at[].set``): XLA compiles and runs the fused elementwise form much faster.
     n, ne, N = robot.n, robot.n_modes, robot.n_links
     tips = _tip_values(ne)
     th0 = z[2]
@@ -82,8 +90,7 @@ def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
     d = robot.shoulder
     # Root of link 1: the shoulder s = r0 + Rot(th0) d.
     P0 = z[:2] + R0 @ d
-    G0 = jnp.zeros((2, n)).at[0, 0].set(1.0).at[1, 1].set(1.0)
-    G0 = G0.at[:, 2].set(R0 @ jnp.array([-d[1], d[0]]))
+    G0 = jnp.asarray(np.eye(2, n)) + (R0 @ jnp.stack([-d[1], d[0]]))[:, None] * _onehot(n, 2)
     c0 = None if zd is None else -(zd[2] ** 2) * (R0 @ d)
 
     Gs, cs, Ps, roots = [], [], [], []
@@ -94,11 +101,10 @@ def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
         e = jnp.stack([jnp.cos(th), jnp.sin(th)])
         nr = jnp.stack([-jnp.sin(th), jnp.cos(th)])
         q = z[qs]
-        G1 = jnp.zeros((2, n)).at[:, ti].set(nr)
-        Gm = jnp.zeros((ne, 2, n))
-        if ne:
-            Gm = Gm.at[:, :, ti].set(-q[:, None] * e[None, :])
-            Gm = Gm.at[np.arange(ne), :, qs.start + np.arange(ne)].set(nr)
+        oh_t = _onehot(n, ti)
+        G1 = nr[:, None] * oh_t
+        oh_q = np.eye(n)[qs]  # (ne, n) one-hot rows of this link's modal coordinates
+        Gm = (-q[:, None, None] * e[None, :, None]) * oh_t + nr[None, :, None] * oh_q[:, None, :]
         G = jnp.concatenate([G0[None], G1[None], Gm], axis=0)  # (2 + ne, 2, n)
         P = jnp.concatenate([P0[None], e[None], q[:, None] * nr[None, :]], axis=0)
         if zd is not None:
@@ -133,9 +139,11 @@ def _link_gram(robot: Robot, i: int):
 def _mass_and_bias(robot: Robot, z, zd=None):
     kin = _kinematics(robot, z, zd)
     n = robot.n
-    M = jnp.zeros((n, n))
-    M = M.at[0, 0].add(robot.platform_mass).at[1, 1].add(robot.platform_mass)
-    M = M.at[2, 2].add(robot.platform_inertia)
+    platform = jnp.concatenate(
+        [jnp.stack([robot.platform_mass, robot.platform_mass, robot.platform_inertia]),
+         jnp.zeros(n - 3)]
+    )
+    M = platform[:, None] * np.eye(n)
     h = jnp.zeros(n)
     for i in range(robot.n_links):
         W = _link_gram(robot, i)
@@ -156,65 +164,79 @@ def _mass_matrix(robot, z):
     return _mass_and_bias(robot, z)[0]
 
 
-def _stiffness_diag(robot: Robot) -> Float[Array, "nq"]:
+def _stiffness_diag(robot: Robot) -> Float[Array, " nq"]:
     lam4 = jnp.asarray(cantilever_roots(robot.n_modes)) ** 4
     per_link = robot.EI[:, None] * lam4[None, :] / robot.link_length[:, None] ** 3
     return per_link.reshape(-1)
 
 
-def _damping_diag(robot: Robot) -> Float[Array, "nq"]:
+def _damping_diag(robot: Robot) -> Float[Array, " nq"]:
     k = _stiffness_diag(robot).reshape(robot.n_links, robot.n_modes)
     c = 2.0 * robot.damping_ratio[:, None] * jnp.sqrt(k * robot.link_mass[:, None])
     return c.reshape(-1)
 
 
 def _embed_diag(robot: Robot, diag) -> Array:
-    return jnp.zeros((robot.n, robot.n)).at[robot.p :, robot.p :].set(jnp.diag(diag))
+    full = jnp.concatenate([jnp.zeros(robot.p), diag])
+    return full[:, None] * np.eye(robot.n)
+
+
+def _input_pattern(robot: Robot):
+    """Constant part of ``E`` (the +-1 entries) and the row selectors of the slopes."""
+    n, p = robot.n, robot.p
+    E = np.zeros((n, robot.m))
+    E[2, 2] = 1.0  # T1 on the platform
+    E[robot.theta_index(0), 3] += 1.0  # shoulder T2: T2 (dth_1 - dth_0)
+    E[2, 3] -= 1.0
+    for i in range(1, robot.n_links):
+        E[robot.theta_index(i), 3 + i] += 1.0
+        E[robot.theta_index(i - 1), 3 + i] -= 1.0
+    for k, link in enumerate(robot.actuator_link):
+        if robot.actuator_kind[k] == "point":
+            E[robot.theta_index(link), p + k] += 1.0
+    return E
 
 
 def _input_matrix(robot: Robot, z) -> Array:
-    n, p, ne = robot.n, robot.p, robot.n_modes
-    E = jnp.zeros((n, robot.m))
-    E = E.at[0:2, 0:2].set(_rot(z[2]))  # thrust in platform axes
-    E = E.at[2, 2].set(1.0)  # T1 on the platform
-    # Shoulder T2: T2 (dth_1 - dth_0).
-    E = E.at[robot.theta_index(0), 3].add(1.0).at[2, 3].add(-1.0)
-    for i in range(1, robot.n_links):  # joint between tip of link i-1 and link i
-        col = 3 + i
-        E = E.at[robot.theta_index(i), col].add(1.0)
-        E = E.at[robot.theta_index(i - 1), col].add(-1.0)
-        if ne:
-            slope = mode_slope(robot.link_length[i - 1], robot.link_length[i - 1], ne)
-            E = E.at[robot.q_slice(i - 1), col].add(-slope)
+    n, p, ne, m = robot.n, robot.p, robot.n_modes, robot.m
+    c, s = jnp.cos(z[2]), jnp.sin(z[2])
+    # Thrust in platform axes: Rot(th0) in the (x0, y0) rows, (Fx, Fy) columns.
+    pc = np.zeros((n, m))
+    pc[0, 0] = pc[1, 1] = 1.0
+    ps = np.zeros((n, m))
+    ps[0, 1], ps[1, 0] = -1.0, 1.0
+    E = jnp.asarray(_input_pattern(robot)) + c * pc + s * ps
+    if not ne:
+        return E
+    rows = np.eye(n)[:, p:].reshape(n, robot.n_links, ne)  # selects q_i rows
+    for i in range(1, robot.n_links):  # joint torque on the deflected tip slope of link i-1
+        slope = mode_slope(robot.link_length[i - 1], robot.link_length[i - 1], ne)
+        E = E - (rows[:, i - 1] @ slope)[:, None] * _onehot(m, 3 + i)
     for k, (link, kind) in enumerate(zip(robot.actuator_link, robot.actuator_kind)):
-        col = p + k
         length = robot.link_length[link]
-        if kind == "point":
-            E = E.at[robot.theta_index(link), col].add(1.0)
-            if ne:
-                E = E.at[robot.q_slice(link), col].add(
-                    mode_slope(robot.actuator_end[k], length, ne)
-                )
-        elif ne:  # patch: modes only
-            E = E.at[robot.q_slice(link), col].add(
-                mode_slope(robot.actuator_end[k], length, ne)
-                - mode_slope(robot.actuator_start[k], length, ne)
-            )
+        slope = mode_slope(robot.actuator_end[k], length, ne)
+        if kind == "patch":  # modes only, the difference of end slopes
+            slope = slope - mode_slope(robot.actuator_start[k], length, ne)
+        E = E + (rows[:, link] @ slope)[:, None] * _onehot(m, p + k)
     return E
 
 
 def _spd_solve(M, b):
-    """Solve ``M x = b`` for symmetric positive definite ``M`` (Cholesky)."""
-    factor = jax.scipy.linalg.cho_factor(M)
-    return jax.scipy.linalg.cho_solve(factor, b)
+    """Solve ``M x = b`` for symmetric positive definite ``M`` (Cholesky); ``b`` (n,) or (n, k).
+
+    LAPACK's Cholesky was measured against a column-unrolled pure-jnp Cholesky for
+    the paper robot (n = 9): faster both for one state and under ``vmap``, and
+    quicker to compile (see benchmarks/RESULTS.md).
+    """
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), b)
 
 
 def _generalized_forces(robot: Robot, z, zd, u) -> Array:
     """``E u - h - K z - C zd`` and the mass matrix, for one state."""
     M, h = _mass_and_bias(robot, z, zd)
     q, qd = z[robot.p :], zd[robot.p :]
-    elastic = jnp.zeros(robot.n).at[robot.p :].set(
-        _stiffness_diag(robot) * q + _damping_diag(robot) * qd
+    elastic = jnp.concatenate(
+        [jnp.zeros(robot.p), _stiffness_diag(robot) * q + _damping_diag(robot) * qd]
     )
     rhs = _input_matrix(robot, z) @ u - h - elastic
     return M, rhs
@@ -316,7 +338,7 @@ def mass_matrix(robot: Robot, z) -> Float[Array, "n n"]:
     return _jit_mass_and_bias(robot, jnp.asarray(z, float))[0]
 
 
-def bias_forces(robot: Robot, z, zd) -> Float[Array, "n"]:
+def bias_forces(robot: Robot, z, zd) -> Float[Array, " n"]:
     """Velocity-product forces ``h(z, zd) = (d(M zd)/dz) zd - dT/dz`` (N, N m), shape (n,)."""
     _entry(robot, z=z, zd=zd)
     return _jit_mass_and_bias(robot, jnp.asarray(z, float), jnp.asarray(zd, float))[1]
@@ -360,7 +382,7 @@ def input_matrix(robot: Robot, z) -> Float[Array, "n m"]:
 _forward_dynamics_jit = eqx.filter_jit(_forward_dynamics)
 
 
-def forward_dynamics(robot: Robot, z, zd, u) -> Float[Array, "n"]:
+def forward_dynamics(robot: Robot, z, zd, u) -> Float[Array, " n"]:
     """Accelerations ``zdd = M^-1 (E u - h - K z - C zd)``.
 
     Args:
@@ -406,7 +428,7 @@ def momentum(robot: Robot, z, zd):
 _com_jit = eqx.filter_jit(_center_of_mass)
 
 
-def center_of_mass(robot: Robot, z) -> Float[Array, "2"]:
+def center_of_mass(robot: Robot, z) -> Float[Array, " 2"]:
     """Centre of mass of the whole system in the inertial frame, m, shape (2,)."""
     _entry(robot, z=z)
     return _com_jit(robot, jnp.asarray(z, float))
@@ -415,7 +437,7 @@ def center_of_mass(robot: Robot, z) -> Float[Array, "2"]:
 _tip_jit = eqx.filter_jit(_tip_deflections)
 
 
-def tip_deflections(robot: Robot, z) -> Float[Array, "N"]:
+def tip_deflections(robot: Robot, z) -> Float[Array, " N"]:
     """Tip deflection ``w_i(l_i)`` of each link, m, shape (N,)."""
     _entry(robot, z=z)
     return _tip_jit(robot, jnp.asarray(z, float))
@@ -435,7 +457,7 @@ def arm_points(robot: Robot, z, k: int = 21) -> Float[Array, "N k 2"]:
 _payload_jit = eqx.filter_jit(_payload_position)
 
 
-def payload_position(robot: Robot, z) -> Float[Array, "2"]:
+def payload_position(robot: Robot, z) -> Float[Array, " 2"]:
     """Inertial position of the payload (tip of the last link), m, shape (2,)."""
     _entry(robot, z=z)
     return _payload_jit(robot, jnp.asarray(z, float))

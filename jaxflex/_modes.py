@@ -30,7 +30,7 @@ import numpy as np
 __all__ = ["cantilever_roots", "mode_shape", "mode_slope", "mode_curvature", "modal_integrals"]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def cantilever_roots(n_modes: int) -> np.ndarray:
     """The first ``n_modes`` roots of ``cos(x) cosh(x) = -1`` (1.875104, 4.694091, ...).
 
@@ -117,7 +117,7 @@ def _np_shape(s, lam):
     return 0.5 * a * np.exp(x - lam) + 0.5 * (1 + sig) * np.exp(-x) - np.cos(x) + sig * np.sin(x)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def modal_integrals(n_modes: int, n_quad: int = 128) -> np.ndarray:
     """Dimensionless Gram matrix of the basis ``(1, s, phi_1(s), .., phi_ne(s))`` on [0, 1].
 

@@ -24,13 +24,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_finite, is_concrete
-from ._controllers import AbstractController, OpenLoop
+from ._controllers import AbstractController, OpenLoop, closed_loop, solve_plant
 from ._custom_types import Array, Float, Int
 from ._maneuver import Maneuver, reference
-from ._mechanics import _input_matrix, _mass_matrix, _spd_solve, _tip_deflections
+from ._mechanics import _tip_deflections
 from ._robot import Robot, validate_robot
 
-__all__ = ["SimulationError", "Status", "Trajectory", "simulate", "simulate_batch", "status_message"]
+__all__ = [
+    "SimulationError",
+    "Status",
+    "Trajectory",
+    "simulate",
+    "simulate_batch",
+    "status_message",
+]
 
 
 class Status(enum.IntEnum):
@@ -80,7 +87,7 @@ class Trajectory(eqx.Module):
         t_switch: the switching time used, s (NaN for single-phase laws).
     """
 
-    ts: Float[Array, "T"]
+    ts: Float[Array, " T"]
     z: Float[Array, "T n"]
     zd: Float[Array, "T n"]
     xs: Float[Array, "T p"]
@@ -105,44 +112,20 @@ class Trajectory(eqx.Module):
         return self.y - self.y_ref
 
 
-def _vector_field(controller, robot, maneuver, prepared, running_cost, phase):
-    def f(t, state, args):
-        z, zd, xs, _ = state
-        zdd, u = controller.dynamics(phase, t, z, zd, xs, robot, maneuver, prepared)
-        y_r = reference(maneuver, t)[0]
-        dJ = jnp.zeros(()) if running_cost is None else running_cost(t, z, zd, u, y_r)
-        return zd, zdd, z[: robot.p] - y_r, jnp.asarray(dJ, dtype=jnp.float64)
-
-    return f
-
-
-def _solve(vf, solver, t0, t1, state0, save_ts, rtol, atol, dt0, max_steps, adjoint):
-    if dt0 is None:
-        controller = diffrax.PIDController(rtol=rtol, atol=atol)
-    else:
-        controller = diffrax.ConstantStepSize()
-    return diffrax.diffeqsolve(
-        diffrax.ODETerm(vf),
-        solver,
-        t0,
-        t1,
-        dt0,
-        state0,
-        saveat=diffrax.SaveAt(ts=save_ts, t1=True),
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        adjoint=adjoint,
-        throw=False,
-    )
-
-
-def _status_of(sol) -> Array:
-    res = sol.result
+def _status_of(result) -> Array:
     return jnp.where(
-        res == diffrax.RESULTS.successful,
+        result == diffrax.RESULTS.successful,
         Status.OK,
-        jnp.where(res == diffrax.RESULTS.max_steps_reached, Status.MAX_STEPS, Status.SOLVER_FAILED),
+        jnp.where(
+            result == diffrax.RESULTS.max_steps_reached, Status.MAX_STEPS, Status.SOLVER_FAILED
+        ),
     )
+
+
+#: Initial step of the adaptive controller, s. Given explicitly so diffrax does not
+#: trace the right-hand side a second time to pick one; the PID controller grows it
+#: by up to 10x per step, so a small value costs a handful of steps.
+_DT0_ADAPTIVE = 1e-4
 
 
 def _simulate(
@@ -154,7 +137,7 @@ def _simulate(
     solver,
     rtol,
     atol,
-    dt0,
+    dt,
     max_steps,
     adjoint,
     running_cost,
@@ -165,58 +148,60 @@ def _simulate(
     z0, zd0 = maneuver.initial_state(robot)
     state0 = (z0, zd0, jnp.zeros(p), jnp.zeros(()))
     t_s = controller.switch_time()
-    args = (solver, rtol, atol, dt0, max_steps, adjoint)
 
-    if t_s is None:
-        vf = _vector_field(controller, robot, maneuver, prepared, running_cost, 0)
-        sol = _solve(vf, solver, 0.0, t_final, state0, ts, *args[1:])
-        states = jax.tree.map(lambda x: x[:-1], sol.ys)
-        final = jax.tree.map(lambda x: x[-1], sol.ys)
-        status = _status_of(sol)
-        n_steps = sol.stats["num_steps"]
-        n_rej = sol.stats["num_rejected_steps"]
-        phase_of = jnp.zeros(ts.shape, dtype=bool)
-        t_s_out = jnp.nan
+    def vector_field(t, state, phase):
+        z, zd, xs, _ = state
+        zdd, u = closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared)
+        y_r = reference(maneuver, t)[0]
+        dJ = jnp.zeros(()) if running_cost is None else running_cost(t, z, zd, u, y_r)
+        return zd, zdd, z[:p] - y_r, jnp.asarray(dJ, dtype=jnp.float64)
+
+    term = diffrax.ODETerm(vector_field)
+    if dt is None:
+        step_control, dt0 = diffrax.PIDController(rtol=rtol, atol=atol), _DT0_ADAPTIVE
     else:
-        t_s = jnp.asarray(t_s, dtype=jnp.float64)
-        vf0 = _vector_field(controller, robot, maneuver, prepared, running_cost, 0)
-        vf1 = _vector_field(controller, robot, maneuver, prepared, running_cost, 1)
-        sol0 = _solve(vf0, solver, 0.0, t_s, state0, jnp.clip(ts, 0.0, t_s), *args[1:])
-        mid = jax.tree.map(lambda x: x[-1], sol0.ys)
-        sol1 = _solve(vf1, solver, t_s, t_final, mid, jnp.clip(ts, t_s, t_final), *args[1:])
-        phase_of = ts > t_s
-        states = jax.tree.map(
-            lambda a, b: jnp.where(
-                phase_of.reshape((-1,) + (1,) * (a.ndim - 1)), b[:-1], a[:-1]
-            ),
-            sol0.ys,
-            sol1.ys,
-        )
-        final = jax.tree.map(lambda x: x[-1], sol1.ys)
-        s0, s1 = _status_of(sol0), _status_of(sol1)
-        status = jnp.where(s0 != Status.OK, s0, s1)
-        n_steps = sol0.stats["num_steps"] + sol1.stats["num_steps"]
-        n_rej = sol0.stats["num_rejected_steps"] + sol1.stats["num_rejected_steps"]
-        t_s_out = t_s
+        step_control, dt0 = diffrax.ConstantStepSize(), dt
 
-    z, zd, xs, _ = states
+    def phase_solve(state, bounds):
+        t0, t1, phase = bounds
+        sol = diffrax.diffeqsolve(
+            term, solver, t0, t1, dt0, state, args=phase,
+            saveat=diffrax.SaveAt(ts=jnp.clip(ts, t0, t1), t1=True),
+            stepsize_controller=step_control, max_steps=max_steps, adjoint=adjoint, throw=False,
+        )
+        final = jax.tree.map(lambda x: x[-1], sol.ys)
+        saved = jax.tree.map(lambda x: x[:-1], sol.ys)
+        stats = (_status_of(sol.result), sol.stats["num_steps"], sol.stats["num_rejected_steps"])
+        return final, (saved, stats)
+
+    # One traced solve, scanned over the phases: [0, t_s] with phase 0, [t_s, t_final]
+    # with phase 1 (or a single phase). The right-hand side is compiled once.
+    if t_s is None:
+        t_s_out = jnp.asarray(jnp.nan)
+        bounds = (jnp.zeros(1), jnp.full(1, t_final), jnp.zeros(1))
+        phase_of = jnp.zeros(ts.shape)
+    else:
+        t_s_out = jnp.asarray(t_s, dtype=jnp.float64)
+        bounds = (jnp.stack([0.0, t_s_out]), jnp.stack([t_s_out, t_final]), jnp.array([0.0, 1.0]))
+        phase_of = (ts > t_s_out).astype(jnp.float64)
+    final, (saved, (codes, steps, rejected)) = jax.lax.scan(phase_solve, state0, bounds)
+    pick = phase_of.astype(jnp.int32)
+    z, zd, xs, _ = jax.tree.map(lambda x: x[pick, jnp.arange(ts.shape[0])], saved)
+    status = codes[jnp.argmax(codes != Status.OK)]  # the first failing phase, else OK
     J = final[3]
 
     def at_save(t, zi, zdi, xsi, ph):
-        _, u0 = controller.dynamics(0, t, zi, zdi, xsi, robot, maneuver, prepared)
-        if t_s is None:
-            u = u0
-        else:
-            _, u1 = controller.dynamics(1, t, zi, zdi, xsi, robot, maneuver, prepared)
-            u = jnp.where(ph, u1, u0)
-        # Decoupling matrix D = C0 M^-1 E1, for the singularity diagnosis.
-        D = _spd_solve(_mass_matrix(robot, zi), _input_matrix(robot, zi)[:, :p])[:p]
-        return u, reference(maneuver, t)[0], jnp.linalg.cond(D)
+        plant = solve_plant(robot, zi, zdi)
+        u = controller.control(ph, t, zi, zdi, xsi, robot, maneuver, prepared, plant)
+        D = plant.SE[:p, :p]  # decoupling matrix C0 M^-1 E1
+        health = jnp.abs(jnp.linalg.det(D)) / jnp.prod(jnp.linalg.norm(D, axis=0))
+        return u, reference(maneuver, t)[0], health
 
-    u, y_ref, cond = jax.vmap(at_save)(ts, z, zd, xs, phase_of)
+    u, y_ref, health = jax.vmap(at_save)(ts, z, zd, xs, phase_of)
     finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(zd)) & jnp.isfinite(J)
-    uses_inverse = not isinstance(controller, OpenLoop)
-    singular = jnp.any(~(cond < 1e12)) if uses_inverse else jnp.array(False)
+    singular = (
+        jnp.any(~(health > 1e-12)) if controller.uses_inverse else jnp.array(False)
+    )
     status = jnp.where(
         status != Status.OK,
         status,
@@ -233,9 +218,9 @@ def _simulate(
         tip_deflection=jax.vmap(lambda zi: _tip_deflections(robot, zi))(z),
         cost=J,
         status=status.astype(jnp.int32),
-        num_steps=n_steps,
-        num_rejected=n_rej,
-        t_switch=jnp.asarray(t_s_out, dtype=jnp.float64),
+        num_steps=jnp.sum(steps),
+        num_rejected=jnp.sum(rejected),
+        t_switch=t_s_out,
     )
 
 
