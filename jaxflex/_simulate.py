@@ -117,9 +117,25 @@ def _status_of(result) -> Array:
         result == diffrax.RESULTS.successful,
         Status.OK,
         jnp.where(
-            result == diffrax.RESULTS.max_steps_reached, Status.MAX_STEPS, Status.SOLVER_FAILED
+            result == diffrax.RESULTS.max_steps_reached,
+            Status.MAX_STEPS,
+            jnp.where(
+                result == diffrax.RESULTS.event_occurred, Status.NONFINITE, Status.SOLVER_FAILED
+            ),
         ),
     )
+
+
+#: A state this large (m, rad, m/s, rad/s) counts as diverged: the solve stops there
+#: (a diffrax ``Event``) instead of grinding through ``max_steps`` rejected steps,
+#: which under ``vmap`` would stall every other sample of the batch.
+DIVERGENCE_LIMIT = 1e6
+
+
+def _diverged(t, state, args, **kwargs):
+    z, zd, _, _ = state
+    big = jnp.maximum(jnp.max(jnp.abs(z)), jnp.max(jnp.abs(zd)))
+    return ~(big < DIVERGENCE_LIMIT)  # also True for NaN
 
 
 #: Initial step of the adaptive controller, s. Given explicitly so diffrax does not
@@ -146,6 +162,12 @@ def _simulate(
     p = robot.p
     prepared = controller.prepare(robot, maneuver)
     z0, zd0 = maneuver.initial_state(robot)
+    # A sample that cannot start (non-finite initial state or gains, e.g. one bad row
+    # of a batch) is not integrated at all: its solve runs over an empty interval from
+    # a zero state and it is reported NONFINITE. Nothing else in the batch waits on it.
+    leaves = [x for x in jax.tree.leaves((z0, zd0, prepared)) if eqx.is_inexact_array(x)]
+    startable = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    z0, zd0 = jnp.where(startable, z0, 0.0), jnp.where(startable, zd0, 0.0)
     state0 = (z0, zd0, jnp.zeros(p), jnp.zeros(()))
     t_s = controller.switch_time()
 
@@ -164,10 +186,12 @@ def _simulate(
 
     def phase_solve(state, bounds):
         t0, t1, phase = bounds
+        t1 = jnp.where(startable, t1, t0)
         sol = diffrax.diffeqsolve(
             term, solver, t0, t1, dt0, state, args=phase,
             saveat=diffrax.SaveAt(ts=jnp.clip(ts, t0, t1), t1=True),
-            stepsize_controller=step_control, max_steps=max_steps, adjoint=adjoint, throw=False,
+            stepsize_controller=step_control, max_steps=max_steps, adjoint=adjoint,
+            event=diffrax.Event(_diverged), throw=False,
         )
         final = jax.tree.map(lambda x: x[-1], sol.ys)
         saved = jax.tree.map(lambda x: x[:-1], sol.ys)
@@ -186,7 +210,9 @@ def _simulate(
         phase_of = (ts > t_s_out).astype(jnp.float64)
     final, (saved, (codes, steps, rejected)) = jax.lax.scan(phase_solve, state0, bounds)
     pick = phase_of.astype(jnp.int32)
-    z, zd, xs, _ = jax.tree.map(lambda x: x[pick, jnp.arange(ts.shape[0])], saved)
+    z, zd, xs, _ = jax.tree.map(
+        lambda x: jnp.where(startable, x[pick, jnp.arange(ts.shape[0])], jnp.nan), saved
+    )
     status = codes[jnp.argmax(codes != Status.OK)]  # the first failing phase, else OK
     J = final[3]
 
@@ -198,7 +224,9 @@ def _simulate(
         return u, reference(maneuver, t)[0], health
 
     u, y_ref, health = jax.vmap(at_save)(ts, z, zd, xs, phase_of)
-    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(zd)) & jnp.isfinite(J)
+    finite = (
+        startable & jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(zd)) & jnp.isfinite(J)
+    )
     singular = (
         jnp.any(~(health > 1e-12)) if controller.uses_inverse else jnp.array(False)
     )
