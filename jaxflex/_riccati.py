@@ -94,6 +94,11 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def _as_array(x):
+    # Nested lists and scalars become NumPy arrays; JAX arrays and tracers pass through.
+    return x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
+
+
 def _float_dtype(*xs):
     dtype = jnp.result_type(*xs)
     if jnp.issubdtype(dtype, jnp.complexfloating):
@@ -104,13 +109,17 @@ def _float_dtype(*xs):
 
 
 def _check_square(name: str, x, n: int | None = None, what: str = "") -> None:
-    shape = jnp.shape(x)
-    if len(shape) != 2 or shape[0] != shape[1] or (n is not None and shape[0] != n):
-        expected = f"({n}, {n})" if n is not None else "a square 2-D matrix"
-        raise ValueError(f"{name} must have shape {expected}{what}, got shape {shape}")
+    shape = np.shape(x)
+    if n is None and (len(shape) != 2 or shape[0] != shape[1]):
+        raise ValueError(f"{name} must be a square 2-D matrix, got shape {shape}")
+    if n is not None and shape != (n, n):
+        raise ValueError(f"{name} must have shape ({n}, {n}){what}, got shape {shape}")
 
 
-def _check_finite(name: str, x) -> None:
+def _check_real_finite(name: str, x) -> None:
+    dtype = jnp.result_type(x)
+    if jnp.issubdtype(dtype, jnp.complexfloating):
+        raise ValueError(f"{name} must be real, got dtype {dtype}")
     if _is_concrete(x):
         xn = np.asarray(x)
         if not np.all(np.isfinite(xn)):
@@ -136,19 +145,18 @@ def _check_symmetric(name: str, x) -> None:
 def _check_lqr_args(A, B, Q, R) -> None:
     """Shape checks always (shapes are static); value checks on concrete inputs."""
     _check_square("A", A)
-    n = jnp.shape(A)[0]
-    b_shape = jnp.shape(B)
+    n = np.shape(A)[0]
+    b_shape = np.shape(B)
     if len(b_shape) != 2 or b_shape[0] != n or b_shape[1] < 1:
         raise ValueError(
             f"B must have shape ({n}, m) with m >= 1 (as many rows as A, whose shape is "
-            f"{jnp.shape(A)}), got shape {b_shape}"
+            f"{np.shape(A)}), got shape {b_shape}"
         )
     m = b_shape[1]
     _check_square("Q", Q, n, f" (n x n with n = {n} states, from A)")
     _check_square("R", R, m, f" (m x m with m = {m} inputs, from B)")
-    _float_dtype(A, B, Q, R)
     for name, x in (("A", A), ("B", B), ("Q", Q), ("R", R)):
-        _check_finite(name, x)
+        _check_real_finite(name, x)
     _check_symmetric("Q", Q)
     _check_symmetric("R", R)
     if _is_concrete(Q):
@@ -376,11 +384,16 @@ def _lyapunov_jit(A, Q):
 
 
 @eqx.filter_jit
-def _lqr_jit(A, B, Q, R, eigenvalues):
+def _lqr_jit(A, B, Q, R):
     A, B, S, cR = _care_symmetric(A, B, Q, R)
-    K = jsl.cho_solve(cR, B.T @ S)
-    E = jnp.linalg.eigvals(jax.lax.stop_gradient(A - B @ K)) if eigenvalues else None
-    return LQRResult(K=K, S=S, E=E)
+    return jsl.cho_solve(cR, B.T @ S), S
+
+
+@eqx.filter_jit
+def _closed_loop_eigvals(A, B, K):
+    # Compiled apart from the solve, so that `care` and `lqr` with or without
+    # eigenvalues share one compiled Riccati solve per shape.
+    return jnp.linalg.eigvals(jax.lax.stop_gradient(A - B @ K))
 
 
 # ---------------------------------------------------------------------------
@@ -410,15 +423,16 @@ def lyapunov(A: Float[ArrayLike, "n n"], Q: Float[ArrayLike, "n n"]) -> Float[Ar
         ValueError: Before any computation, if ``A`` is not square or ``Q`` is not
             ``(n, n)``, or, for concrete (non-tracer) inputs, if either contains NaN or
             inf or ``A`` is not Hurwitz.
-        EquinoxRuntimeError: At run time (also under ``jit``), if the iteration fails
-            and the solution would be non-finite, e.g. a traced ``A`` that is not
-            Hurwitz.
+        RuntimeError: At run time (also under ``jit``), if the iteration fails and the
+            solution would be non-finite, e.g. a traced ``A`` that is not Hurwitz (the
+            ``eqx.error_if`` error, as in `care`).
     """
+    A, Q = _as_array(A), _as_array(Q)
     _check_square("A", A)
-    n = jnp.shape(A)[0]
-    _check_square("Q", Q, n, f" (same as A, whose shape is {jnp.shape(A)})")
-    _check_finite("A", A)
-    _check_finite("Q", Q)
+    n = np.shape(A)[0]
+    _check_square("Q", Q, n, f" (same as A, whose shape is {np.shape(A)})")
+    _check_real_finite("A", A)
+    _check_real_finite("Q", Q)
     if _is_concrete(A):
         lam = np.linalg.eigvals(np.asarray(A, dtype=float))
         if lam.size and np.max(lam.real) >= 0:
@@ -460,13 +474,17 @@ def care(
             not positive semidefinite, ``R`` is not positive definite, ``(A, B)`` is
             not stabilizable, or ``Q`` leaves an imaginary-axis mode of ``A``
             unobserved. The message names the argument.
-        EquinoxRuntimeError: At run time (also under ``jit``, where the value checks
-            above cannot run) if the solve fails and ``S`` would be non-finite. Under
-            ``vmap`` it is raised if any batch element fails.
+        RuntimeError: At run time (also under ``jit``, where the value checks above
+            cannot run) if the solve fails and ``S`` would be non-finite: the
+            ``eqx.error_if`` error (``equinox.EquinoxRuntimeError``; under an outer
+            ``jax.jit`` JAX re-raises it as its own runtime error, or as a ``ValueError``,
+            with the same message). Under ``vmap`` it is raised if any batch element
+            fails.
     """
+    A, B, Q, R = (_as_array(x) for x in (A, B, Q, R))
     _check_lqr_args(A, B, Q, R)
-    # Shares its compiled computation with `lqr(..., eigenvalues=False)`.
-    return _lqr_jit(*_as_float(A, B, Q, R), eigenvalues=False).S
+    # Shares its compiled computation with `lqr`.
+    return _lqr_jit(*_as_float(A, B, Q, R))[1]
 
 
 def lqr(
@@ -501,7 +519,11 @@ def lqr(
 
     Raises:
         ValueError: As for `care`, before any computation.
-        EquinoxRuntimeError: As for `care`, at run time.
+        RuntimeError: As for `care`, at run time.
     """
+    A, B, Q, R = (_as_array(x) for x in (A, B, Q, R))
     _check_lqr_args(A, B, Q, R)
-    return _lqr_jit(*_as_float(A, B, Q, R), eigenvalues=bool(eigenvalues))
+    A, B, Q, R = _as_float(A, B, Q, R)
+    K, S = _lqr_jit(A, B, Q, R)
+    E = _closed_loop_eigvals(A, B, K) if eigenvalues else None
+    return LQRResult(K=K, S=S, E=E)
