@@ -2,13 +2,44 @@
 
 Importing jaxflex turns on float64 in JAX (``jax_enable_x64``): the physics is
 computed in double precision throughout.
+
+It also turns on JAX's persistent compilation cache (in ``~/.cache/jaxflex/xla``,
+or ``$JAXFLEX_CACHE_DIR``) unless the user configured one already or set
+``JAXFLEX_COMPILATION_CACHE=0``: a closed-loop simulation takes tens of seconds to
+compile on a small CPU, and the second ``jaxflex reproduce`` should not pay it again.
+For the compiled programs to be cacheable they must hold no host callbacks, so
+jaxflex asks equinox (if it is not imported yet and the user set nothing) for
+``EQX_ON_ERROR=nan``: diffrax's in-graph sanity checks (save times inside
+``[t0, t1]``, ...) then return NaN instead of calling back to Python. jaxflex checks
+all of those inputs in Python before integrating, and reports a NaN that reaches a
+simulation as its ``Status.NONFINITE``.
 """
 
 import importlib.metadata
+import os as _os
+import sys as _sys
 
-import jax as _jax
+if "equinox" not in _sys.modules:
+    _os.environ.setdefault("EQX_ON_ERROR", "nan")
+if "numpy" not in _sys.modules:
+    # The LAPACK behind JAX's CPU linear algebra: multi-threaded solves of the small
+    # matrices here (n <= 40) only add synchronization cost.
+    _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
+if (
+    _os.environ.get("JAXFLEX_COMPILATION_CACHE", "1") != "0"
+    and _jax.config.jax_compilation_cache_dir is None
+):
+    _jax.config.update(
+        "jax_compilation_cache_dir",
+        _os.environ.get(
+            "JAXFLEX_CACHE_DIR", _os.path.join(_os.path.expanduser("~"), ".cache", "jaxflex", "xla")
+        ),
+    )
+    _jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 from ._controllers import STABILIZERS as STABILIZERS
 from ._controllers import AbstractController as AbstractController

@@ -1,5 +1,9 @@
-"""Test configuration: float64 everywhere, named tolerances in one place."""
+"""Test configuration: float64 everywhere, single-threaded small-matrix LAPACK."""
 
-import jax
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
