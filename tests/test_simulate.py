@@ -67,15 +67,18 @@ def test_open_loop_law_and_state_tuple():
     zd0 = jnp.zeros(robot.n)
 
     def thrust(t, z, zd):
-        return jnp.zeros(robot.m).at[0].set(1.0)  # 1 N along the platform x axis
+        # 1 N along the INERTIAL x axis, expressed in platform axes: Rot(-th_0) (1, 0).
+        fx, fy = jnp.cos(z[2]), -jnp.sin(z[2])
+        return jnp.concatenate([jnp.stack([fx, fy]), jnp.zeros(robot.m - 2)])
 
     traj = jf.simulate(robot, (z0, zd0), thrust, 1.0, n_save=5, rtol=1e-10, atol=1e-12)
     total = float(robot.platform_mass + robot.link_mass.sum() + robot.payload_mass)
     com = np.array([jf.center_of_mass(robot, z) for z in traj.z])
-    # A constant 1 N force along x (platform at rest, th_0 = 0, momentum starts at zero and
-    # the platform does not rotate): the centre of mass moves as x = t^2 / (2 m_total).
+    # A constant 1 N inertial force from rest: the system's centre of mass moves as
+    # x = t^2 / (2 m_total), y = const, whatever the arm does.
     np.testing.assert_allclose(com[:, 0] - com[0, 0], np.asarray(traj.ts) ** 2 / (2 * total),
                                rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(com[:, 1], com[0, 1], atol=1e-10)
     with pytest.raises(ValueError, match="input law returned shape"):
         jf.simulate(robot, (z0, zd0), lambda t, z, zd: jnp.zeros(3), 1.0)
 
