@@ -32,7 +32,7 @@ import numpy as np
 
 from ._checks import check_state
 from ._custom_types import Array, Float
-from ._modes import cantilever_roots, modal_integrals, mode_slope
+from ._modes import cantilever_roots, modal_integrals
 from ._robot import Robot, validate_robot
 
 __all__ = [
@@ -197,8 +197,31 @@ def _input_pattern(robot: Robot):
     return E
 
 
-def _input_matrix(robot: Robot, z) -> Array:
+def _slope_layout(robot: Robot):
+    """Where the mode slopes enter ``E``: one term per (joint or actuator) station.
+
+    Returns ``(kind, link, sign, col, sel, onehot)``: per term the station kind
+    (``"joint"``, ``"end"``, ``"start"``), the link it bends, its sign and input
+    column, plus the constant selector ``sel`` (n, K, ne) of that link's modal rows
+    and the one-hot ``onehot`` (K, m) of its column.
+    """
     n, p, ne, m = robot.n, robot.p, robot.n_modes, robot.m
+    terms = [("joint", i - 1, -1.0, 3 + i) for i in range(1, robot.n_links)]
+    for k, (link, kind) in enumerate(zip(robot.actuator_link, robot.actuator_kind)):
+        terms.append(("end", link, 1.0, p + k))
+        if kind == "patch":  # modes only, the difference of the end slopes
+            terms.append(("start", link, -1.0, p + k))
+    K = len(terms)
+    sel = np.zeros((n, K, ne))
+    onehot = np.zeros((K, m))
+    for t, (_, link, sign, col) in enumerate(terms):
+        sel[robot.q_slice(link), t, :] = sign * np.eye(ne)
+        onehot[t, col] = 1.0
+    return terms, sel, onehot
+
+
+def _input_matrix(robot: Robot, z) -> Array:
+    n, m = robot.n, robot.m
     c, s = jnp.cos(z[2]), jnp.sin(z[2])
     # Thrust in platform axes: Rot(th0) in the (x0, y0) rows, (Fx, Fy) columns.
     pc = np.zeros((n, m))
@@ -206,19 +229,29 @@ def _input_matrix(robot: Robot, z) -> Array:
     ps = np.zeros((n, m))
     ps[0, 1], ps[1, 0] = -1.0, 1.0
     E = jnp.asarray(_input_pattern(robot)) + c * pc + s * ps
-    if not ne:
+    terms, sel, onehot = _slope_layout(robot)
+    if not robot.n_modes or not terms:
         return E
-    rows = np.eye(n)[:, p:].reshape(n, robot.n_links, ne)  # selects q_i rows
-    for i in range(1, robot.n_links):  # joint torque on the deflected tip slope of link i-1
-        slope = mode_slope(robot.link_length[i - 1], robot.link_length[i - 1], ne)
-        E = E - (rows[:, i - 1] @ slope)[:, None] * _onehot(m, 3 + i)
-    for k, (link, kind) in enumerate(zip(robot.actuator_link, robot.actuator_kind)):
-        length = robot.link_length[link]
-        slope = mode_slope(robot.actuator_end[k], length, ne)
-        if kind == "patch":  # modes only, the difference of end slopes
-            slope = slope - mode_slope(robot.actuator_start[k], length, ne)
-        E = E + (rows[:, link] @ slope)[:, None] * _onehot(m, p + k)
-    return E
+    # All station slopes in one vectorized evaluation: joints act on the deflected tip
+    # slope of the previous link, point torquers at their station, patches at both ends.
+    station = []
+    for kind, link, _, col in terms:
+        if kind == "joint":
+            station.append(robot.link_length[link])
+        else:
+            k = col - robot.p
+            station.append(robot.actuator_end[k] if kind == "end" else robot.actuator_start[k])
+    lengths = robot.link_length[np.array([t[1] for t in terms])]
+    slopes = _slopes(jnp.stack(station), lengths, robot.n_modes)  # (K, ne)
+    return E + jnp.einsum("rkj,kj,kc->rc", sel, slopes, onehot)
+
+
+def _slopes(xi, lengths, n_modes: int):
+    """``Phi_j'(xi_k; l_k)`` for stations ``xi`` (K,) on links of lengths ``lengths`` (K,)."""
+    from ._modes import _shape_derivatives
+
+    lam = cantilever_roots(n_modes)
+    return _shape_derivatives((xi / lengths)[:, None], lam, 1) * (lam / lengths[:, None])
 
 
 def _spd_solve(M, b):
