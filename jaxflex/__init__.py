@@ -69,10 +69,16 @@ from ._mechanics import output_matrix as output_matrix
 from ._mechanics import payload_position as payload_position
 from ._mechanics import stiffness_matrix as stiffness_matrix
 from ._mechanics import tip_deflections as tip_deflections
+from ._metrics import Metrics as Metrics
+from ._metrics import trajectory_metrics as trajectory_metrics
 from ._modes import cantilever_roots as cantilever_roots
 from ._modes import mode_curvature as mode_curvature
 from ._modes import mode_shape as mode_shape
 from ._modes import mode_slope as mode_slope
+from ._montecarlo import MonteCarloResult as MonteCarloResult
+from ._montecarlo import Scatter as Scatter
+from ._montecarlo import monte_carlo as monte_carlo
+from ._reproduce import reproduce as reproduce
 from ._riccati import LQRResult as LQRResult
 from ._riccati import care as care
 from ._riccati import lqr as lqr
@@ -85,6 +91,20 @@ from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
 from ._simulate import simulate_batch as simulate_batch
 from ._simulate import status_message as status_message
+
+
+def __getattr__(name):
+    # Plotting and animation need matplotlib: loaded on first use, never at import.
+    if name == "animate":
+        from ._animate import animate
+
+        return animate
+    if name == "plot":
+        import importlib
+
+        return importlib.import_module(".plot", __name__)
+    raise AttributeError(f"module 'jaxflex' has no attribute {name!r}")
+
 
 try:
     __version__ = importlib.metadata.version("jaxflex")
