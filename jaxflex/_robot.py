@@ -322,7 +322,7 @@ def validate_robot(robot: Robot) -> None:
                 f"actuator_link[{k}] = {link}; expected 0 <= link < n_links = {n_links}"
             )
         length = lengths[link]
-        for name, value in (("actuator_start", start[k]), ("actuator_end", end[k])):
+        for name, value in (("actuator_end", end[k]), ("actuator_start", start[k])):
             if not 0.0 <= value <= length:
                 raise ValueError(
                     f"{name}[{k}] = {_show(value)} m is outside link {link} "

@@ -403,8 +403,8 @@ def simulate_batch(
         kwargs.get("rtol", 1e-7), kwargs.get("atol", 1e-9), kwargs.get("dt"),
         kwargs.get("max_steps", 100_000),
     )
-    if controller_axis is None:
-        controller = sample_ctrl
+    if controller_axis is None or not isinstance(controller, AbstractController):
+        controller = sample_ctrl  # (a plain function is wrapped as OpenLoop)
     solver = kwargs.get("solver") or diffrax.Tsit5()
     adjoint = kwargs.get("adjoint") or diffrax.RecursiveCheckpointAdjoint()
     return _batch_jit(
