@@ -1,0 +1,147 @@
+"""``jaxflex animate``: simulate the paper maneuver and write an animation (GIF or MP4)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+_STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
+_VIEWS = ("both", "maneuver", "robot")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``animate`` on the ``jaxflex`` command's subparsers."""
+    parser = subparsers.add_parser(
+        "animate",
+        help="animate the paper maneuver (deforming robot, reference path) as GIF or MP4",
+        description=(
+            "Simulate the paper maneuver (x0 5->0 m, y0 -10->0 m, th_0 60->90 deg, "
+            "th_1 45->90 deg, th_2 90->0 deg in 5 s) on the paper robot under the inverse "
+            "controller and the chosen stabilizer, and write an animation of the deforming "
+            "robot: platform, links with deflections magnified about their rigid chords, "
+            "the reference paths of the platform and the end effector, the time."
+        ),
+    )
+    parser.add_argument(
+        "--stabilizer", default="composite", choices=_STABILIZERS,
+        help="stabilizer: 'none' (inverse control alone), 'composite' (composite LQR from "
+        "--t-switch on), 'composite_only' (composite LQR from t = 0), 'decoupled' "
+        "(flexible-mode LQR from --t-switch on), 'velocity' (velocity feedback from "
+        "--t-switch on) (default: composite)",
+    )
+    parser.add_argument("--t-switch", type=float, default=5.0, metavar="S",
+                        help="switching time of the stabilizer, s (default: 5)")
+    parser.add_argument("--t-final", type=float, default=20.0, metavar="S",
+                        help="simulated horizon, s (default: 20)")
+    parser.add_argument(
+        "--magnification", type=float, default=None, metavar="K",
+        help="deflection magnification k >= 0 (dimensionless; 1 = true scale) "
+        "(default: a round number that draws the largest deflection at about a quarter "
+        "of a link length)",
+    )
+    parser.add_argument("--out", default="maneuver.gif", metavar="FILE",
+                        help="output file, .gif (Pillow) or .mp4 (needs ffmpeg) "
+                        "(default: maneuver.gif)")
+    parser.add_argument("--printed-stiffness", action="store_true",
+                        help="use the paper's printed link stiffness EI = 120 N m^2 instead "
+                        "of the calibrated EI = 60 N m^2 (default: calibrated)")
+    parser.add_argument("--fps", type=float, default=20.0,
+                        help="frames per second of the animation (default: 20)")
+    parser.add_argument("--max-frames", type=int, default=200, metavar="N",
+                        help="at most N frames, thinned evenly from the 201 times saved over "
+                        "--t-final (default: 200)")
+    parser.add_argument("--view", default="both", choices=_VIEWS,
+                        help="'maneuver' (inertial frame), 'robot' (close-up moving with the "
+                        "platform) or 'both' side by side (default: both)")
+    parser.add_argument("--dpi", type=float, default=80.0,
+                        help="resolution, dots per inch (default: 80)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress output (default: progress on stderr)")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def _check(args) -> None:
+    from ._cli import UsageError
+
+    if not (math.isfinite(args.t_final) and args.t_final > 0):
+        raise UsageError(f"--t-final = {args.t_final}; expected a positive time in s")
+    if args.stabilizer not in ("none", "composite_only") and not (
+        math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
+    ):
+        raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
+                         f"--t-final = {args.t_final} s")
+    if args.magnification is not None and not (
+        math.isfinite(args.magnification) and args.magnification >= 0
+    ):
+        raise UsageError(f"--magnification = {args.magnification}; expected a number >= 0")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise UsageError(f"--fps = {args.fps}; expected a positive number of frames per second")
+    if args.max_frames < 1:
+        raise UsageError(f"--max-frames = {args.max_frames}; expected an integer >= 1")
+    if not (math.isfinite(args.dpi) and args.dpi > 0):
+        raise UsageError(f"--dpi = {args.dpi}; expected a positive number")
+    from ._animate import _check_path
+
+    try:
+        _check_path(args.out)
+    except ValueError as err:
+        raise UsageError(str(err).replace("path = ", "--out = ", 1)) from None
+
+
+def run(args) -> int:
+    """Run ``jaxflex animate``; 0 on success, 1 if the simulation failed part way."""
+    _check(args)  # before importing JAX or compiling anything
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never a window
+
+    import jaxflex as jf
+
+    from ._animate import animate
+
+    robot = jf.Robot.paper_printed() if args.printed_stiffness else jf.Robot.paper()
+    controller = jf.paper_controller(robot, args.stabilizer, t_switch=args.t_switch)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    say(f"simulating the paper maneuver ({robot.label}, stabilizer {args.stabilizer}, "
+        f"{args.t_final:g} s; the first run compiles, tens of seconds) ...")
+    start = time.perf_counter()
+    traj = jf.simulate(robot, jf.Maneuver.paper(), controller, args.t_final, throw=False)
+    say(f"simulated in {time.perf_counter() - start:.1f} s")
+    status = int(traj.status)
+    if status != 0:
+        print(f"warning: the simulation stopped early: {jf.status_message(status)}; "
+              "animating what was computed", file=sys.stderr)
+
+    bar = None
+
+    def progress(frame, total):
+        nonlocal bar
+        if args.quiet:
+            return
+        if bar is None:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc="frames", unit="frame", file=sys.stderr)
+        bar.update(1)
+
+    start = time.perf_counter()
+    try:
+        anim = animate(traj, robot, magnification=args.magnification, fps=args.fps,
+                       path=args.out, max_frames=args.max_frames, view=args.view, dpi=args.dpi,
+                       title=f"{robot.label}; stabilizer {args.stabilizer}", progress=progress)
+    except ValueError as err:
+        if status == 0:
+            raise
+        print(f"jaxflex animate: nothing to animate: {err}", file=sys.stderr)
+        return 1
+    if bar is not None:
+        bar.close()
+    import matplotlib.pyplot as plt
+
+    plt.close(anim._fig)
+    print(f"wrote {args.out} ({anim._n_frames} frames at {args.fps:g} fps, "
+          f"{time.perf_counter() - start:.1f} s)")
+    return 0 if status == 0 else 1
