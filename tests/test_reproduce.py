@@ -18,6 +18,7 @@ import jaxflex as jf
 from jaxflex import _cli
 from jaxflex._reproduce import (
     EXPERIMENTS,
+    _lqr_designs,
     _paper_gains,
     _PaperExperiments,
     _settle_time,
@@ -175,6 +176,22 @@ def test_experiment_controller_is_the_paper_controller():
         if phase:  # the stabilizers do act after the switch
             assert not np.allclose(lib[EXPERIMENTS.index("none")],
                                    lib[EXPERIMENTS.index("decoupled")])
+
+
+def test_printed_stiffness_designs_are_stable_and_match_scipy():
+    """``--printed-stiffness``: the composite problem is well posed (SciPy solves it to a
+    stable loop) although ``jf.lqr``'s eager PBH test calls it unstabilizable."""
+    import scipy.linalg as sl
+
+    robot, man = jf.Robot.paper_printed(), jf.Maneuver.paper()
+    laws = tuple(jf.paper_controller(robot, name) for name in EXPERIMENTS)
+    composite, decoupled = _lqr_designs(robot, man, laws)
+    A, B = (np.asarray(x) for x in jf.linearize(robot, man.y_target))
+    q, r = jf.paper_composite_weights(robot)
+    S = sl.solve_continuous_are(A, B, np.diag(q), np.diag(r))
+    np.testing.assert_allclose(composite.S, S, rtol=1e-8, atol=1e-8 * np.abs(S).max())
+    assert np.asarray(composite.E).real.max() < 0
+    assert np.asarray(decoupled.E).real.max() < 0
 
 
 def test_bad_arguments_raise_before_simulating(tmp_path):
