@@ -371,14 +371,22 @@ def paper_controller(
 
 
 def closed_loop_eigenvalues(robot: Robot, controller: PaperController, y_star):
-    """Closed-loop eigenvalues of the LQR designs at ``y_star``: dict name -> (k,) complex."""
+    """Closed-loop eigenvalues of the paper's LQR designs linearized at ``y_star``.
+
+    Returns:
+        ``{"composite": (2n,) complex, "decoupled": (2 N n_e,) complex}`` (the second
+        only for a robot with modes and link actuators), in 1/s.
+
+    Raises:
+        ValueError: ``y_star`` is not of shape (p,), or a weight is invalid.
+    """
+    from ._linearize import decoupled_model, linearize
     from ._riccati import lqr
 
     out = {}
-    A, B = _linearize(robot, jnp.asarray(y_star, float))
+    A, B = linearize(robot, y_star)
     out["composite"] = lqr(A, B, controller.Q, controller.R).E
     if robot.nq and robot.n_actuators:
-        model = _decoupled_model(robot, jnp.asarray(y_star, float))
+        model = decoupled_model(robot, y_star)
         out["decoupled"] = lqr(model.A_f, model.B_f, controller.Q_f, controller.R_f).E
     return out
-

@@ -182,13 +182,18 @@ def _check_lqr_args(A, B, Q, R) -> None:
         scale = max(1.0, float(np.linalg.norm(np.hstack([An, Bn]), 2)))
         eye = np.eye(n)
         for mu in lam[lam.real >= -_PBH_RTOL * scale]:
-            smin = np.linalg.svd(np.hstack([An - mu * eye, Bn]), compute_uv=False)[-1]
-            if smin <= _PBH_RTOL * scale:
+            # Rank is invariant under row scaling: equilibrate the rows of the PBH matrix
+            # so that stiff rows (modal stiffness ~1e4-1e6) do not set the tolerance for
+            # the small entries of B. Then the test is scale-free: ||rows|| = 1.
+            pbh = np.hstack([An - mu * eye, Bn])
+            pbh = pbh / np.maximum(np.linalg.norm(pbh, axis=1, keepdims=True), 1e-300)
+            smin = np.linalg.svd(pbh, compute_uv=False)[-1]
+            if smin <= _PBH_RTOL * np.sqrt(n):
                 raise ValueError(
                     f"(A, B) must be stabilizable, but the mode of A with eigenvalue "
                     f"{complex(mu):.6g} (real part >= 0) is uncontrollable from B: PBH test "
-                    f"gives smallest singular value {smin:.3g} of [A - mu I, B] "
-                    f"(tolerance {_PBH_RTOL * scale:.3g})"
+                    f"gives smallest singular value {smin:.3g} of the row-equilibrated "
+                    f"[A - mu I, B] (tolerance {_PBH_RTOL * np.sqrt(n):.3g})"
                 )
         if _is_concrete(Q):
             Qn = np.asarray(Q, dtype=float)

@@ -180,7 +180,11 @@ def _simulate(
 
     term = diffrax.ODETerm(vector_field)
     if dt is None:
-        step_control, dt0 = diffrax.PIDController(rtol=rtol, atol=atol), _DT0_ADAPTIVE
+        # The reference's jerk jumps at t = tau: land a step exactly there.
+        step_control = diffrax.PIDController(
+            rtol=rtol, atol=atol, jump_ts=jnp.atleast_1d(maneuver.tau)
+        )
+        dt0 = _DT0_ADAPTIVE
     else:
         step_control, dt0 = diffrax.ConstantStepSize(), dt
 

@@ -347,8 +347,6 @@ def test_target_of_wrong_size_raises(robot, maneuver, no_integration):
         jf.decoupled_model(robot, np.zeros(6))
 
 
-@pytest.mark.xfail(raises=TypeError, strict=False,
-                   reason="closed_loop_eigenvalues does not check y_star (TypeError from jnp)")
 def test_closed_loop_eigenvalues_target_of_wrong_size_raises(robot):
     ctrl = jf.paper_controller(robot, "composite")
     with pytest.raises(ValueError, match="y_star"):
