@@ -1,0 +1,297 @@
+"""Throughput of the paper maneuver: jaxflex (batched, several solvers) vs the SciPy baseline.
+
+Unit of work: the paper maneuver (``jf.Maneuver.paper()``, 20 s, inverse control then
+the composite LQR switched in at 5 s), 201 save points.
+
+For each solver setting and batch size B the script compiles ONE program (ahead of
+time, ``jit(...).lower(...).compile()``, timed separately), runs it, and reports
+maneuvers/s after compilation, the solver steps, and the cost of one vmapped solver
+step (wall time / the batch's largest step count: under ``vmap`` the adaptive
+``while_loop`` runs until its slowest sample is done). The SciPy baseline
+(``benchmarks/scipy_baseline.py``, RK45 rtol 1e-6 atol 1e-9) runs in the same process,
+and the JAX result is compared with it (max tip-deflection difference).
+
+Every time is given as wall clock AND process CPU time: the machine may be shared,
+and the CPU time is the less load-sensitive of the two (XLA's CPU runtime may use
+more than one thread, so CPU time can exceed wall time on an idle machine).
+
+Examples::
+
+    python benchmarks/bench_throughput.py --sizes 1,16,256 --solvers tsit5,dopri5,fixed
+    python benchmarks/bench_throughput.py --sizes 256 --modes vmap,map --scatter
+    python benchmarks/bench_throughput.py --sizes 4096 --solvers tsit5 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def machine_info() -> dict:
+    """nproc, CPU model, load average (uptime), python/jax versions, device list."""
+    import jax
+
+    model = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        up = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        up = str(os.getloadavg())
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "nproc": os.cpu_count(),
+        "cpu": model,
+        "uptime": up,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "devices": [str(d) for d in jax.devices()],
+    }
+
+
+class Timer:
+    """Wall clock and process CPU time of a block."""
+
+    def __enter__(self):
+        self.w0, self.c0 = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.w0
+        self.cpu = time.process_time() - self.c0
+
+
+SOLVERS = {
+    # name: (solver factory, simulate kwargs)
+    "tsit5": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9)),
+    "dopri5": (lambda d: d.Dopri5(), dict(rtol=1e-6, atol=1e-9)),
+    "fixed": (lambda d: d.Tsit5(), dict(dt=1e-3)),  # fixed-step Tsit5, dt = 1 ms
+    "fixed4": (lambda d: d.Tsit5(), dict(dt=4e-3)),  # fixed-step Tsit5, dt = 4 ms
+    "tight": (lambda d: d.Tsit5(), dict(rtol=1e-10, atol=1e-12)),
+}
+
+
+def install_prototype():
+    """PROTOTYPE of a change to the lead's ``jaxflex/_controllers.py`` (for measurement only).
+
+    Monkeypatches, in this process only, the two small linear solves of the closed-loop
+    right-hand side with the unrolled pure-``jnp`` versions of
+    ``bench_forward_dynamics.py``: the Cholesky solve ``M^-1 [f0, E]`` of
+    ``solve_plant`` (``_controllers._spd_solve``) and the LU solve ``D^-1 (v - a)`` of
+    ``inverse_control``. Everything else is the lead's code, unchanged.
+    """
+    import jax.numpy as jnp
+    from bench_forward_dynamics import chol_solve_unrolled, gauss_solve_unrolled
+
+    import jaxflex._controllers as ctl
+    from jaxflex._maneuver import reference
+
+    def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant):
+        p = robot.p
+        a = plant.S0[:p] + plant.SE[:p, p:] @ u_f
+        D = plant.SE[:p, :p]
+        y_r, yd_r, ydd_r = reference(maneuver, t)
+        e, ed = z[:p] - y_r, zd[:p] - yd_r
+        lam = lambda_e
+        v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
+        return jnp.concatenate([gauss_solve_unrolled(D, v - a), u_f])
+
+    ctl._spd_solve = chol_solve_unrolled
+    ctl.inverse_control = inverse_control
+
+
+def paper_problem(stabilizer="composite"):
+    import jaxflex as jf
+
+    robot = jf.Robot.paper()
+    return robot, jf.Maneuver.paper(), jf.paper_controller(robot, stabilizer)
+
+
+def build_batched(robot, maneuver, controller, solver_name, batch, *, mode="vmap",
+                  t_final=20.0, n_save=201):
+    """Compile B copies of the maneuver; returns (run, info) with run() -> traj (host)."""
+    import diffrax
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import jaxflex as jf
+
+    make, kw = SOLVERS[solver_name]
+    kw = dict(kw, solver=make(diffrax), n_save=n_save, max_steps=100_000)
+    params, static = eqx.partition((robot, controller), eqx.is_array)
+
+    def one(man, params):
+        r, c = eqx.combine(params, static)
+        return jf.simulate(r, man, c, t_final, throw=False, **kw)
+
+    if batch == 1:
+        fn = jax.jit(lambda man, params: jax.tree.map(lambda x: x[None], one(man, params)))
+        man_in = maneuver
+    else:
+        man_in = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), maneuver)
+        if mode == "vmap":
+            fn = jax.jit(jax.vmap(one, in_axes=(0, None)))
+        elif mode == "map":  # sequential over the batch: no masking, no slowest-sample wait
+            fn = jax.jit(lambda man, params: jax.lax.map(lambda m: one(m, params), man))
+        elif mode.startswith("map"):  # "map16": lax.map over vmapped groups of 16
+            k = int(mode[3:])
+            fn = jax.jit(lambda man, params: jax.lax.map(lambda m: one(m, params), man,
+                                                         batch_size=k))
+        else:
+            raise ValueError(mode)
+    with Timer() as t_lower:
+        lowered = fn.lower(man_in, params)
+    with Timer() as t_comp:
+        compiled = lowered.compile()
+    info = dict(lower_wall=t_lower.wall, lower_cpu=t_lower.cpu, compile_wall=t_comp.wall,
+                compile_cpu=t_comp.cpu)
+
+    def run():
+        return jax.block_until_ready(compiled(man_in, params))
+
+    return run, info
+
+
+def time_run(run, repeats):
+    best = None
+    for _ in range(repeats):
+        with Timer() as t:
+            out = run()
+        if best is None or t.wall < best[0].wall:
+            best = (t, out)
+    return best
+
+
+def scipy_reference(t_final=20.0, n_save=201, rtol=1e-6, atol=1e-9, repeats=1):
+    import scipy_baseline as sb
+
+    ts = np.linspace(0.0, t_final, n_save)
+    best = None
+    for _ in range(repeats):
+        res = sb.run_paper("composite", t_final=t_final, rtol=rtol, atol=atol, t_eval=ts)
+        if best is None or res["wall_time"] < best["wall_time"]:
+            best = res
+    return best
+
+
+def bench(args) -> dict:
+    import jax
+
+    robot, maneuver, controller = paper_problem()
+    out = {"machine": machine_info(), "command": " ".join(sys.argv), "runs": []}
+    print(json.dumps(out["machine"], indent=1), flush=True)
+
+    base = None
+    if args.scipy:
+        base = scipy_reference(repeats=args.scipy_repeats)
+        out["scipy"] = dict(wall=base["wall_time"], cpu=base["cpu_time"], nfev=base["nfev"],
+                            maneuvers_per_s_wall=1.0 / base["wall_time"],
+                            maneuvers_per_s_cpu=1.0 / base["cpu_time"],
+                            peak_tip=np.max(np.abs(base["tip"]), axis=0).tolist())
+        print(f"scipy baseline: wall {base['wall_time']:.3f} s  cpu {base['cpu_time']:.3f} s  "
+              f"nfev {base['nfev']}", flush=True)
+
+    for solver in args.solvers:
+        for size in args.sizes:
+            for mode in (args.modes if size > 1 else ["vmap"]):
+                run, info = build_batched(robot, maneuver, controller, solver, size, mode=mode)
+                reps = args.repeats if size <= 16 else 1
+                t, traj = time_run(run, reps)
+                steps = np.asarray(traj.num_steps)
+                status = np.asarray(traj.status)
+                rec = dict(solver=solver, batch=size, mode=mode, **info, run_wall=t.wall,
+                           run_cpu=t.cpu, maneuvers_per_s_wall=size / t.wall,
+                           maneuvers_per_s_cpu=size / t.cpu, steps_max=int(steps.max()),
+                           steps_mean=float(steps.mean()), n_ok=int(np.sum(status == 0)),
+                           step_wall_us=1e6 * t.wall / steps.max(),
+                           sample_step_wall_us=1e6 * t.wall / steps.max() / size,
+                           peak_tip=np.max(np.abs(np.asarray(traj.tip_deflection[0])),
+                                           axis=0).tolist())
+                if base is not None:
+                    tip = np.asarray(traj.tip_deflection[0])
+                    rec["max_tip_diff_vs_scipy"] = float(np.max(np.abs(tip - base["tip"])))
+                    rec["speedup_wall"] = rec["maneuvers_per_s_wall"] * base["wall_time"]
+                    rec["speedup_cpu"] = rec["maneuvers_per_s_cpu"] * base["cpu_time"]
+                out["runs"].append(rec)
+                print(json.dumps(rec), flush=True)
+                del run, traj
+                jax.clear_caches()
+
+    if args.scatter:
+        import jaxflex as jf
+        from jaxflex._montecarlo import monte_carlo
+
+        for size in [s for s in args.sizes if s > 1]:
+            res = monte_carlo(robot, controller, size, chunk=size, seed=0, progress=False,
+                              save_tips=False, rtol=1e-6, atol=1e-9)
+            steps = np.asarray(res.num_steps)
+            tm = res.summary["timing"]
+            rec = dict(solver="tsit5", batch=size, mode="vmap-scatter",
+                       compile_wall=tm["compile_s"], run_wall=tm["run_s"],
+                       maneuvers_per_s_wall=size / tm["run_s"], steps_max=int(steps.max()),
+                       steps_mean=float(steps.mean()),
+                       wasted_fraction=float(1.0 - steps.mean() / steps.max()),
+                       n_ok=int(np.sum(res.ok)),
+                       step_wall_us=1e6 * tm["run_s"] / steps.max())
+            out["runs"].append(rec)
+            print(json.dumps(rec), flush=True)
+            del jf
+    out["machine_end"] = machine_info()["uptime"]
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="1,16,256",
+                    help="comma-separated batch sizes (default 1,16,256; 4096 takes long)")
+    ap.add_argument("--solvers", default="tsit5,dopri5,fixed",
+                    help=f"comma-separated solver settings from {sorted(SOLVERS)} "
+                         "(default tsit5,dopri5,fixed)")
+    ap.add_argument("--modes", default="vmap",
+                    help="batching: vmap, map (lax.map, sequential), mapK (lax.map over "
+                         "vmapped groups of K); comma-separated (default vmap)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed repeats for B <= 16 (3)")
+    ap.add_argument("--no-scipy", dest="scipy", action="store_false",
+                    help="skip the SciPy baseline")
+    ap.add_argument("--scipy-repeats", type=int, default=1, help="SciPy baseline repeats (1)")
+    ap.add_argument("--scatter", action="store_true",
+                    help="also run monte_carlo batches (scattered samples) of each size > 1")
+    ap.add_argument("--prototype", action="store_true",
+                    help="monkeypatch the lead's solves with the unrolled prototypes "
+                         "(see install_prototype)")
+    ap.add_argument("--json", default=None, help="write the results to this JSON file")
+    args = ap.parse_args(argv)
+    args.sizes = [int(s) for s in args.sizes.split(",") if s]
+    args.solvers = [s for s in args.solvers.split(",") if s]
+    args.modes = [s for s in args.modes.split(",") if s]
+    import jaxflex  # noqa: F401  (float64)
+
+    if args.prototype:
+        install_prototype()
+    out = bench(args)
+    out["prototype"] = bool(args.prototype)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

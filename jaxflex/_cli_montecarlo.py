@@ -1,0 +1,144 @@
+"""``jaxflex montecarlo``: scattered paper maneuvers, metrics, summary and plots.
+
+Writes into ``--out``: ``results.npz`` (per-sample inputs, metrics, statuses and
+reasons; see :func:`jaxflex._montecarlo.save_npz`), ``summary.json`` (counts per
+status, failures with reasons, percentiles of every metric, timings, the options
+used) and the PNG plots ``histograms.png``, ``tip_envelope.png``, ``scatter.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+_STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
+
+
+def add_parser(subparsers):
+    parser = subparsers.add_parser(
+        "montecarlo",
+        help="Monte Carlo of scattered paper maneuvers (metrics, summary, plots)",
+        description=(
+            "Simulate N paper maneuvers of the paper robot (EI = 60 N m^2) with scattered "
+            "initial outputs (+-0.5 m, +-5 deg), initial rates and modal deflections, target "
+            "offsets (+-0.5 m, +-5 deg) and +-20%% masses, EI and payload (jaxflex.Scatter "
+            "defaults); the LQR gains are re-solved for every sample. Failed samples are "
+            "reported, never fatal."
+        ),
+    )
+    parser.add_argument("--n", type=int, required=True, help="number of samples (required)")
+    parser.add_argument("--stabilizer", default="composite", choices=_STABILIZERS,
+                        help="stabilizer switched in after the inverse controller "
+                             "(default: composite)")
+    parser.add_argument("--t-switch", type=float, default=5.0,
+                        help="switching time, s (default: 5)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="random seed; sample i uses fold_in(key(seed), i) (default: 0)")
+    parser.add_argument("--chunk", type=int, default=256,
+                        help="samples per compiled batch, rounded up to a multiple of the "
+                             "device count (default: 256)")
+    parser.add_argument("--t-final", type=float, default=20.0,
+                        help="simulated time per sample, s (default: 20)")
+    parser.add_argument("--n-save", type=int, default=201,
+                        help="save points per sample, metrics use them (default: 201)")
+    parser.add_argument("--rtol", type=float, default=1e-7,
+                        help="relative tolerance of the adaptive solver (default: 1e-7)")
+    parser.add_argument("--atol", type=float, default=1e-9,
+                        help="absolute tolerance of the adaptive solver (default: 1e-9)")
+    parser.add_argument("--out", default="montecarlo",
+                        help="output folder, created if missing (default: ./montecarlo)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def _check(args):
+    from ._cli import UsageError
+
+    if args.n < 1:
+        raise UsageError(f"--n = {args.n}; expected an integer >= 1")
+    if args.chunk < 1:
+        raise UsageError(f"--chunk = {args.chunk}; expected an integer >= 1")
+    if args.seed < 0:
+        raise UsageError(f"--seed = {args.seed}; expected an integer >= 0")
+    if not (math.isfinite(args.t_final) and args.t_final > 0):
+        raise UsageError(f"--t-final = {args.t_final}; expected a positive time in s")
+    if args.stabilizer not in ("none", "composite_only") and not (
+        math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
+    ):
+        raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
+                         f"--t-final = {args.t_final} s")
+    if args.n_save < 2:
+        raise UsageError(f"--n-save = {args.n_save}; expected an integer >= 2")
+    for name in ("rtol", "atol"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise UsageError(f"--{name} = {value}; expected a positive tolerance")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".jaxflex_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise UsageError(f"--out = {str(out)!r} is not a writable folder ({err.strerror})")
+    return out
+
+
+def run(args) -> int:
+    out = _check(args)
+    import jaxflex as jf
+
+    from ._montecarlo import monte_carlo, save_npz
+
+    robot = jf.Robot.paper()
+    controller = jf.paper_controller(robot, args.stabilizer, t_switch=args.t_switch)
+    result = monte_carlo(
+        robot, controller, args.n, seed=args.seed, t_final=args.t_final, chunk=args.chunk,
+        progress=not args.no_progress, n_save=args.n_save, rtol=args.rtol, atol=args.atol,
+    )
+    save_npz(result, out / "results.npz")
+    summary = dict(result.summary)
+    summary["options"] = {
+        "n": args.n, "stabilizer": args.stabilizer, "t_switch": args.t_switch,
+        "seed": args.seed, "chunk": args.chunk, "t_final": args.t_final,
+        "n_save": args.n_save, "rtol": args.rtol, "atol": args.atol,
+        "robot": robot.label, "command": "jaxflex " + " ".join(sys.argv[1:]),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
+    written = ["results.npz", "summary.json"]
+    if not args.no_plots:
+        from ._plot_montecarlo import (
+            plot_metric_histograms,
+            plot_metric_scatter,
+            plot_tip_envelope,
+        )
+
+        figures = {"histograms.png": lambda: plot_metric_histograms(result),
+                   "tip_envelope.png": lambda: plot_tip_envelope(result)}
+        if result.ok.any():
+            figures["scatter.png"] = lambda: plot_metric_scatter(result)
+        for name, make in figures.items():
+            make().savefig(out / name, dpi=110)
+            written.append(name)
+
+    counts = {k: v for k, v in summary["counts"].items() if v}
+    timing = summary["timing"]
+    print(f"{args.n} samples ({args.stabilizer}, seed {args.seed}): "
+          + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    print(f"compile {timing['compile_s']:.1f} s, run {timing['run_s']:.1f} s "
+          f"({timing['maneuvers_per_s']:.3g} maneuvers/s)")
+    for name in ("peak_tip_deflection[link1]", "settling_time", "residual_energy"):
+        st = summary["metrics"].get(name)
+        if st and st["p50"] is not None:
+            print(f"{name}: median {st['p50']:.4g}, 5-95% [{st['p5']:.4g}, {st['p95']:.4g}]"
+                  + (f", {st['n_inf']} inf" if st["n_inf"] else ""))
+    for fail in summary["failures"][:10]:
+        print(f"sample {fail['index']}: {fail['status']}: {fail['reason']}")
+    if len(summary["failures"]) > 10:
+        print(f"... and {len(summary['failures']) - 10} more failures (see summary.json)")
+    print(f"wrote {', '.join(written)} to {out}")
+    return 0

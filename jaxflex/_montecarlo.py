@@ -1,0 +1,617 @@
+"""Batch Monte Carlo of maneuvers under scattered initial states, targets and parameters.
+
+What one sample is
+------------------
+Sample ``i`` draws its perturbations with the key ``jax.random.fold_in(key(seed), i)``:
+the samples depend on the seed and their index only, never on the chunk size, the
+number of devices or the number of hosts. A :class:`Scatter` (or any
+:class:`AbstractScatter`) turns the key into a perturbed ``(robot, maneuver)``: the
+robot is changed with ``eqx.tree_at``; the controller keeps its weights and
+solves its gains (the LQR of ``jaxflex.paper_controller``) inside the simulation,
+for the perturbed robot and target, so every sample is a robot designed with the
+same recipe. (The plant and the controller's model are the same perturbed robot:
+this is a scatter of designs, not a model-mismatch study.)
+
+How a batch runs
+----------------
+The ``n`` samples are cut into chunks of ``chunk`` samples (rounded up to a multiple
+of the device count; the last chunk is padded by repeating its last index, and the
+padding is dropped afterwards), so one compiled program serves every chunk. Each
+chunk is ``jax.vmap`` of the single-sample function (sample, simulate, metrics),
+spread over a 1-D :class:`jax.sharding.Mesh` of the devices with ``jax.shard_map``:
+every device runs its own slice of the batch, with its own adaptive ``while_loop``
+(no cross-device reduction at each solver step). Only the metrics, statuses, the
+sampled inputs and the tip deflections come back to the host.
+
+A sample whose simulation fails never aborts the batch: its metrics are NaN, its
+status (:class:`jaxflex.Status`) and the readable reason (:func:`jaxflex.status_message`)
+are reported, and it is counted in the summary.
+
+GPU and several hosts
+---------------------
+The same code runs unchanged on a GPU (``pip install jax[cuda12]``): ``jax.devices()``
+lists the GPUs and the mesh spans them. For several hosts, call
+``jax.distributed.initialize()`` (coordinator address, number of processes and
+process id, or the cluster's environment) at the top of the SAME script on every
+host, before any other JAX call; ``jax.devices()`` then lists the devices of all
+hosts, every host builds the same global index array (``jax.make_array_from_callback``
+fills in its own shards), each device simulates its slice, and the results are
+gathered to every host with ``multihost_utils.process_allgather``. Because the
+samples depend on ``(seed, index)`` only, the answer is the same on 1 CPU, 8 GPUs
+or 4 hosts.
+"""
+
+from __future__ import annotations
+
+import abc
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._checks import _show, check_finite, is_concrete
+from ._controllers import AbstractController
+from ._custom_types import Array, Float, Int
+from ._maneuver import Maneuver
+from ._metrics import Metrics, metric_names, trajectory_metrics
+from ._robot import Robot, validate_robot
+from ._simulate import Status, simulate, status_message
+
+__all__ = [
+    "AbstractScatter",
+    "Scatter",
+    "Sample",
+    "MonteCarloResult",
+    "monte_carlo",
+    "summarize",
+    "perturbations",
+    "save_npz",
+]
+
+_BATCH = "batch"  # the mesh axis name
+_INVALID = " (a sampled input was non-finite: the sample was not simulated)"
+
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class Sample(eqx.Module):
+    """The inputs of one sample (leaves carry a leading (n,) axis in a result).
+
+    Attributes:
+        robot: the perturbed robot that was simulated.
+        maneuver: the perturbed maneuver (``y0``, ``y_target``, ``q0``, ``zd0`` set).
+    """
+
+    robot: Robot
+    maneuver: Maneuver
+
+
+class AbstractScatter(eqx.Module):
+    """A distribution of ``(robot, maneuver)`` around nominal ones.
+
+    Subclasses implement :meth:`sample`, a pure JAX function of a key (it runs
+    inside ``jit`` and ``vmap``).
+    """
+
+    @abc.abstractmethod
+    def sample(self, key, robot: Robot, maneuver: Maneuver) -> Sample:
+        """One perturbed ``Sample`` drawn with ``key`` around ``(robot, maneuver)``."""
+
+    def check(self, robot: Robot, maneuver: Maneuver) -> None:
+        """Raise ``ValueError`` if the distribution does not fit ``robot``/``maneuver``."""
+
+
+class Scatter(AbstractScatter):
+    """Independent uniform perturbations, each ``U(-w, w)`` for a half-width ``w``.
+
+    Defaults scatter the paper maneuver moderately; set a half-width to 0 to switch
+    that perturbation off (``Scatter.none()`` switches all of them off).
+
+    Attributes:
+        y0_position: initial ``x0, y0`` around the nominal start, m (0.5).
+        y0_angle: initial angles ``th_0 .. th_N`` around the nominal start, rad (5°).
+        rate_position: initial rates of ``x0, y0``, m/s (0.05).
+        rate_angle: initial angular rates, rad/s (2°/s).
+        modal: initial modal coordinates ``q`` (tip deflection ``w(l) = sum 2 (-1)^j q_j``),
+            m (0.005).
+        modal_rate: initial modal rates, m/s (0.05).
+        target_position: target ``x0*, y0*`` around the nominal target, m (0.5).
+        target_angle: target angles around the nominal target, rad (5°).
+        mass: relative scatter of the platform mass (its inertia scaled by the same
+            factor) and, independently, of each link mass (0.2 = ±20%).
+        EI: relative scatter of each link's bending stiffness (0.2).
+        payload: relative scatter of the payload mass (0.2).
+    """
+
+    y0_position: Float[Array, ""] = eqx.field(converter=_f64, default=0.5)
+    y0_angle: Float[Array, ""] = eqx.field(converter=_f64, default=float(np.deg2rad(5.0)))
+    rate_position: Float[Array, ""] = eqx.field(converter=_f64, default=0.05)
+    rate_angle: Float[Array, ""] = eqx.field(converter=_f64, default=float(np.deg2rad(2.0)))
+    modal: Float[Array, ""] = eqx.field(converter=_f64, default=0.005)
+    modal_rate: Float[Array, ""] = eqx.field(converter=_f64, default=0.05)
+    target_position: Float[Array, ""] = eqx.field(converter=_f64, default=0.5)
+    target_angle: Float[Array, ""] = eqx.field(converter=_f64, default=float(np.deg2rad(5.0)))
+    mass: Float[Array, ""] = eqx.field(converter=_f64, default=0.2)
+    EI: Float[Array, ""] = eqx.field(converter=_f64, default=0.2)
+    payload: Float[Array, ""] = eqx.field(converter=_f64, default=0.2)
+
+    def __check_init__(self):
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            check_finite(f"Scatter.{name}", value)
+            if np.ndim(value) != 0:
+                raise ValueError(f"Scatter.{name} has shape {np.shape(value)}; expected ()")
+            if is_concrete(value) and float(value) < 0:
+                raise ValueError(f"Scatter.{name} = {_show(value)}; expected a half-width >= 0")
+        for name in ("mass", "EI", "payload"):
+            value = getattr(self, name)
+            if is_concrete(value) and float(value) >= 1:
+                raise ValueError(
+                    f"Scatter.{name} = {_show(value)}; a relative half-width must be < 1 "
+                    "(the parameter must stay positive)"
+                )
+
+    @classmethod
+    def none(cls) -> Scatter:
+        """No perturbation at all: every sample is the nominal maneuver."""
+        return cls(**{name: 0.0 for name in cls.__dataclass_fields__})
+
+    def sample(self, key, robot: Robot, maneuver: Maneuver) -> Sample:
+        p, n, N = robot.p, robot.n, robot.n_links
+        k = jax.random.split(key, 8)
+
+        def u(kk, shape):
+            return jax.random.uniform(kk, shape, jnp.float64, -1.0, 1.0)
+
+        rigid = jnp.concatenate([jnp.full(2, 1.0), jnp.zeros(p - 2)])  # 1 on x0, y0
+        angle = 1.0 - rigid
+        y0 = maneuver.y0 + u(k[0], (p,)) * (rigid * self.y0_position + angle * self.y0_angle)
+        y_target = maneuver.y_target + u(k[1], (p,)) * (
+            rigid * self.target_position + angle * self.target_angle
+        )
+        q0_nom = jnp.zeros(robot.nq) if maneuver.q0 is None else maneuver.q0
+        zd0_nom = jnp.zeros(n) if maneuver.zd0 is None else maneuver.zd0
+        q0 = q0_nom + u(k[2], (robot.nq,)) * self.modal
+        rate_scale = jnp.concatenate(
+            [rigid * self.rate_position + angle * self.rate_angle, jnp.full(robot.nq, 1.0)
+             * self.modal_rate]
+        )
+        zd0 = zd0_nom + u(k[3], (n,)) * rate_scale
+        f_platform = 1.0 + self.mass * u(k[4], ())
+        f_links = 1.0 + self.mass * u(k[5], (N,))
+        f_EI = 1.0 + self.EI * u(k[6], (N,))
+        f_payload = 1.0 + self.payload * u(k[7], ())
+        new_robot = eqx.tree_at(
+            lambda r: (r.platform_mass, r.platform_inertia, r.link_mass, r.EI, r.payload_mass),
+            robot,
+            (
+                robot.platform_mass * f_platform,
+                robot.platform_inertia * f_platform,
+                robot.link_mass * f_links,
+                robot.EI * f_EI,
+                robot.payload_mass * f_payload,
+            ),
+        )
+        new_maneuver = Maneuver(y0=y0, y_target=y_target, tau=maneuver.tau, q0=q0, zd0=zd0)
+        return Sample(robot=new_robot, maneuver=new_maneuver)
+
+
+class MonteCarloResult(eqx.Module):
+    """The outcome of :func:`monte_carlo` (NumPy arrays, leading axis = sample index).
+
+    Attributes:
+        samples: the per-sample inputs (:class:`Sample`: perturbed robots and maneuvers).
+        metrics: the per-sample :class:`jaxflex.Metrics` (NaN where the sample failed).
+        status: :class:`jaxflex.Status` code per sample, (n,).
+        reasons: readable reason per sample (``"ok"`` when it succeeded).
+        num_steps: solver steps (accepted + rejected, all phases) per sample, (n,).
+        ts: save times, s, (T,).
+        tip_deflection: tip deflection per sample, save time and link, (n, T, N), m
+            (``None`` when ``save_tips=False``).
+        robot, maneuver: the nominal robot and maneuver the samples scatter around.
+        seed: the seed.
+        summary: counts per status, failures with their reasons, percentile statistics
+            of every metric over the successful samples, and timings (a JSON-ready dict;
+            see :func:`summarize`).
+    """
+
+    samples: Sample
+    metrics: Metrics
+    status: Int[np.ndarray, " n"]
+    reasons: tuple[str, ...]
+    num_steps: Int[np.ndarray, " n"]
+    ts: Float[np.ndarray, " T"]
+    tip_deflection: Float[np.ndarray, "n T N"] | None
+    robot: Robot
+    maneuver: Maneuver
+    seed: int
+    summary: dict
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return int(self.status.shape[0])
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Boolean mask of the successful samples, (n,)."""
+        return self.status == Status.OK
+
+    @property
+    def failures(self) -> list[tuple[int, str]]:
+        """``(index, reason)`` of every failed sample."""
+        return [(int(i), self.reasons[i]) for i in np.flatnonzero(~self.ok)]
+
+
+# --------------------------------------------------------------------------- statistics
+
+_PERCENTILES = (5, 25, 50, 75, 95)
+
+
+def _stats(values: np.ndarray) -> dict:
+    finite = values[np.isfinite(values)]
+    out = {"n_finite": int(finite.size), "n_inf": int(np.sum(np.isinf(values)))}
+    if finite.size == 0:
+        out.update({k: None for k in ("mean", "std", "min", "max")})
+        out.update({f"p{q}": None for q in _PERCENTILES})
+        return out
+    out.update(mean=float(finite.mean()), std=float(finite.std()), min=float(finite.min()),
+               max=float(finite.max()))
+    for q, v in zip(_PERCENTILES, np.percentile(finite, _PERCENTILES)):
+        out[f"p{q}"] = float(v)
+    return out
+
+
+def summarize(metrics: Metrics, status, reasons: Sequence[str], robot: Robot | None = None
+              ) -> dict:
+    """Counts per status, the failures, and statistics of every metric component.
+
+    Statistics (mean, std, min, max and the 5/25/50/75/95th percentiles) are over
+    the successful samples and the FINITE values only; ``n_inf`` counts the
+    infinite ones (a settling time is ``inf`` when the run never settles).
+
+    Returns:
+        A JSON-ready dict ``{"n", "counts", "failures", "metrics"}``.
+    """
+    status = np.asarray(status)
+    ok = status == Status.OK
+    counts = {s.name: int(np.sum(status == s)) for s in Status}
+    failures = [
+        {"index": int(i), "status": Status(int(status[i])).name, "reason": reasons[i]}
+        for i in np.flatnonzero(~ok)
+    ]
+    stats = {name: _stats(v[ok]) for name, v in metric_names(metrics, robot).items()}
+    return {"n": int(status.size), "counts": counts, "failures": failures, "metrics": stats}
+
+
+def perturbations(result: MonteCarloResult) -> dict[str, np.ndarray]:
+    """The quantities that vary across the samples, ``{name: (n,) array}``.
+
+    Robot parameters are relative to the nominal robot (``EI[link1]`` = 0.1 means
+    +10%); maneuver entries are offsets from the nominal maneuver (m, rad, m/s,
+    rad/s). Entries that do not vary are left out.
+    """
+    out: dict[str, np.ndarray] = {}
+    nominal_r, nominal_m = result.robot, result.maneuver
+    for field in ("platform_mass", "link_mass", "EI", "payload_mass"):
+        got = np.asarray(getattr(result.samples.robot, field)).reshape(result.n, -1)
+        nom = np.asarray(getattr(nominal_r, field)).reshape(1, -1)
+        rel = got / nom - 1.0
+        for k in range(rel.shape[1]):
+            name = field if rel.shape[1] == 1 else f"{field}[link{k + 1}]"
+            out[name] = rel[:, k]
+    p = nominal_r.p
+    from ._metrics import output_labels
+
+    labels = output_labels(p)
+    zero_n = np.zeros(nominal_r.n)
+    for field, nom, lab in (
+        ("y0", np.asarray(nominal_m.y0), labels),
+        ("y_target", np.asarray(nominal_m.y_target), labels),
+        ("q0", np.zeros(nominal_r.nq) if nominal_m.q0 is None else np.asarray(nominal_m.q0),
+         [f"q{k + 1}" for k in range(nominal_r.nq)]),
+        ("zd0", zero_n if nominal_m.zd0 is None else np.asarray(nominal_m.zd0),
+         labels + [f"q{k + 1}" for k in range(nominal_r.nq)]),
+    ):
+        got = getattr(result.samples.maneuver, field)
+        if got is None:
+            continue
+        delta = np.asarray(got).reshape(result.n, -1) - nom.reshape(1, -1)
+        for k in range(delta.shape[1]):
+            out[f"{field}[{lab[k]}]"] = delta[:, k]
+    def varies(v):
+        finite = v[np.isfinite(v)]
+        return finite.size > 1 and np.ptp(finite) > 0
+
+    return {k: v for k, v in out.items() if varies(v)}
+
+
+def save_npz(result: MonteCarloResult, path) -> None:
+    """Write the per-sample inputs, metrics, statuses and reasons to a ``.npz`` file.
+
+    Keys: ``status``, ``reasons``, ``num_steps``, ``ts``, ``tip_deflection`` (if kept),
+    ``metric/<name>`` (one per metric component), ``robot/<leaf>`` and
+    ``maneuver/<leaf>`` (the per-sample inputs), ``perturbation/<name>``.
+    """
+    arrays = {
+        "status": np.asarray(result.status),
+        "reasons": np.asarray(result.reasons, dtype=str),
+        "num_steps": np.asarray(result.num_steps),
+        "ts": np.asarray(result.ts),
+        "seed": np.asarray(result.seed),
+    }
+    if result.tip_deflection is not None:
+        arrays["tip_deflection"] = np.asarray(result.tip_deflection)
+    for name, value in metric_names(result.metrics, result.robot).items():
+        arrays[f"metric/{name}"] = value
+    for prefix, tree in (("robot", result.samples.robot), ("maneuver", result.samples.maneuver)):
+        for field in tree.__dataclass_fields__:
+            value = getattr(tree, field)
+            if eqx.is_array_like(value) and not isinstance(value, (str, tuple, int)):
+                arrays[f"{prefix}/{field}"] = np.asarray(value)
+    for name, value in perturbations(result).items():
+        arrays[f"perturbation/{name}"] = value
+    np.savez_compressed(path, **arrays)
+
+
+# ------------------------------------------------------------------------------ driver
+
+
+def _check_int(name, value, minimum):
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name} = {value!r}; expected an integer >= {minimum}")
+    return int(value)
+
+
+def _global_array(host: np.ndarray, sharding) -> Array:
+    """A (possibly multi-host) global array from the same host value on every process."""
+    return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
+#: Compiled chunk programs of recent calls, keyed by everything that fixes the program
+#: (the static parts of robot/maneuver/controller/distribution, leaf shapes, t_final,
+#: simulate options, devices, chunk size). A second call that differs only in array
+#: VALUES (seed, nominal parameters, scatter widths, gains) reuses the program.
+_COMPILED: dict = {}
+_CACHE_SIZE = 8
+
+
+def _cache_key(static, params, t_final, save_tips, simulate_kwargs, devices, size):
+    leaves, treedef = jax.tree.flatten(params)
+    key = (static, treedef, tuple((x.shape, str(x.dtype)) for x in leaves), t_final,
+           save_tips, tuple(sorted(simulate_kwargs.items())), tuple(devices), size)
+    try:
+        hash(key)
+    except TypeError:  # an unhashable option (e.g. an array in simulate_kwargs): no cache
+        return None
+    return key
+
+
+def _fill_like(nominal: Maneuver, drawn: Maneuver, robot: Robot) -> Maneuver:
+    """``nominal`` with the optional fields that ``drawn`` sets filled in (zeros)."""
+    q0 = nominal.q0
+    if q0 is None and drawn.q0 is not None:
+        q0 = jnp.zeros(robot.nq)
+    zd0 = nominal.zd0
+    if zd0 is None and drawn.zd0 is not None:
+        zd0 = jnp.zeros(robot.n)
+    return Maneuver(y0=nominal.y0, y_target=nominal.y_target, tau=nominal.tau, q0=q0, zd0=zd0)
+
+
+def _where(pred, a, b):
+    """Leafwise ``where(pred, a, b)`` of two pytrees of the same structure."""
+    try:
+        return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+    except ValueError as err:
+        raise ValueError(
+            "AbstractScatter.sample must return a Sample whose robot and maneuver have the "
+            f"structure of the nominal ones (optional q0/zd0 may be set): {err}"
+        ) from None
+
+
+def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
+    """The jitted chunk program: indices (B,) -> per-sample outputs, sharded over ``mesh``."""
+
+    def one(index, seed, params):
+        robot, maneuver, controller, scatter = eqx.combine(params, static)
+        key = jax.random.fold_in(jax.random.key(seed), index)
+        drawn = scatter.sample(key, robot, maneuver)
+        # A sample with a non-finite input is not simulated: the nominal problem runs in
+        # its place (so no solver or LQR sees a NaN: jaxflex.lqr's error_if would abort
+        # the whole batch) and the sample is reported as NONFINITE.
+        leaves = jax.tree.leaves(eqx.filter(drawn, eqx.is_inexact_array))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        fallback = Sample(robot=robot, maneuver=_fill_like(maneuver, drawn.maneuver, robot))
+        safe = _where(finite, drawn, fallback)
+        traj = simulate(safe.robot, safe.maneuver, controller, t_final, throw=False,
+                        **simulate_kwargs)
+        status = jnp.where(finite, traj.status, Status.NONFINITE).astype(jnp.int32)
+        traj = eqx.tree_at(lambda t: t.status, traj, status)
+        metrics = trajectory_metrics(safe.robot, safe.maneuver, traj)
+        tips = jnp.where(finite, traj.tip_deflection, jnp.nan) if save_tips else None
+        return drawn, metrics, status, ~finite, traj.num_steps, tips, traj.ts
+
+    def local(indices, seed, params):
+        return jax.vmap(one, in_axes=(0, None, None))(indices, seed, params)
+
+    sharded = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(PartitionSpec(_BATCH), PartitionSpec(), PartitionSpec()),
+        out_specs=PartitionSpec(_BATCH),
+        check_vma=False,
+    )
+    return jax.jit(sharded)
+
+
+def monte_carlo(
+    robot: Robot,
+    controller: AbstractController,
+    n: int,
+    *,
+    maneuver: Maneuver | None = None,
+    seed: int = 0,
+    t_final: float = 20.0,
+    chunk: int = 256,
+    distribution: AbstractScatter | None = None,
+    devices: Sequence | None = None,
+    progress: bool = True,
+    save_tips: bool = True,
+    **simulate_kwargs,
+) -> MonteCarloResult:
+    """Simulate ``n`` scattered maneuvers and collect their metrics (never aborts).
+
+    Args:
+        robot: the nominal robot.
+        controller: the controller; its gains are re-solved for every sample's robot
+            and target inside the simulation (e.g. ``jaxflex.paper_controller(robot)``).
+        n: number of samples.
+        maneuver: the nominal maneuver; default ``jaxflex.Maneuver.paper()``.
+        seed: the random seed; sample ``i`` uses ``fold_in(key(seed), i)``.
+        t_final: end time of every simulation, s.
+        chunk: samples per compiled batch (rounded up to a multiple of the device
+            count; smaller when ``n`` is smaller). Memory grows with it.
+        distribution: the scatter; default :class:`Scatter()` (see its defaults).
+        devices: the devices to spread each chunk over; default ``jax.devices()``.
+        progress: show a tqdm bar (maneuvers/s and ETA, updated per chunk).
+        save_tips: keep the tip deflection time series of every sample (for the
+            envelope plot), ``n * n_save * N`` floats.
+        **simulate_kwargs: passed to :func:`jaxflex.simulate` (``n_save``, ``rtol``,
+            ``atol``, ``solver``, ``dt``, ``max_steps``, ...).
+
+    Returns:
+        A :class:`MonteCarloResult`; ``summary["timing"]`` holds the compile time,
+        the run time and the throughput (maneuvers/s after compilation).
+
+    Raises:
+        ValueError: malformed arguments (before anything is compiled or integrated).
+    """
+    if not isinstance(robot, Robot):
+        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    validate_robot(robot)
+    if not isinstance(controller, AbstractController):
+        raise ValueError(f"controller = {controller!r}; expected a jaxflex controller "
+                         "(e.g. jaxflex.paper_controller(robot))")
+    n = _check_int("n", n, 1)
+    chunk = _check_int("chunk", chunk, 1)
+    seed = _check_int("seed", seed, 0)
+    if not (isinstance(t_final, (int, float, np.integer, np.floating)) and t_final > 0):
+        raise ValueError(f"t_final = {t_final!r}; expected a positive number of seconds")
+    t_final = float(t_final)
+    if maneuver is None:
+        if robot.n_links != 2:
+            raise ValueError(
+                f"maneuver = None uses the paper maneuver (2 links); robot has "
+                f"{robot.n_links} links: pass a jaxflex.Maneuver"
+            )
+        maneuver = Maneuver.paper()
+    if not isinstance(maneuver, Maneuver):
+        raise ValueError(f"maneuver = {maneuver!r}; expected a jaxflex.Maneuver")
+    maneuver.check(robot)
+    controller.check(robot, maneuver, t_final)
+    distribution = Scatter() if distribution is None else distribution
+    if not isinstance(distribution, AbstractScatter):
+        raise ValueError(f"distribution = {distribution!r}; expected a jaxflex.Scatter "
+                         "(or an AbstractScatter)")
+    distribution.check(robot, maneuver)
+    if "throw" in simulate_kwargs:
+        raise ValueError("throw is not an option of monte_carlo: failed samples are reported")
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty; expected at least one jax device")
+    n_dev = len(devices)
+    size = -(-min(chunk, n) // n_dev) * n_dev  # samples per compiled chunk
+    n_chunks = -(-n // size)
+
+    mesh = Mesh(np.asarray(devices), (_BATCH,))
+    params, static = eqx.partition((robot, maneuver, controller, distribution), eqx.is_array)
+    batch_sharding = NamedSharding(mesh, PartitionSpec(_BATCH))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    params_dev = jax.tree.map(lambda x: _global_array(np.asarray(x), replicated), params)
+    seed_dev = _global_array(np.asarray(seed, dtype=np.uint32), replicated)
+
+    def indices_of(c):
+        idx = np.arange(c * size, (c + 1) * size)
+        return np.minimum(idx, n - 1).astype(np.int32)  # pad by repeating the last index
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n, unit="maneuvers", disable=not progress, dynamic_ncols=True,
+               smoothing=0.3)
+    bar.set_description("compiling")
+    t0 = time.perf_counter()
+    cache_key = _cache_key(static, params, t_final, save_tips, simulate_kwargs, devices, size)
+    compiled = _COMPILED.get(cache_key) if cache_key is not None else None
+    if compiled is None:
+        fn = _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh)
+        compiled = fn.lower(_global_array(indices_of(0), batch_sharding), seed_dev,
+                            params_dev).compile()
+        if cache_key is not None:
+            _COMPILED[cache_key] = compiled
+            while len(_COMPILED) > _CACHE_SIZE:
+                _COMPILED.pop(next(iter(_COMPILED)))
+    compile_s = time.perf_counter() - t0
+    bar.set_description("simulating")
+    bar.reset(total=n)  # the rate and ETA count from here, not from the compile
+
+    outputs = []
+    t1 = time.perf_counter()
+    pending = None
+    for c in range(n_chunks):
+        out = compiled(_global_array(indices_of(c), batch_sharding), seed_dev, params_dev)
+        if pending is not None:  # fetch the previous chunk while this one runs
+            outputs.append(_to_host(pending[0]))
+            bar.update(pending[1])
+        pending = (out, min(size, n - c * size))
+    outputs.append(_to_host(pending[0]))
+    bar.update(pending[1])
+    run_s = time.perf_counter() - t1
+    bar.close()
+
+    merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outputs)
+    drawn, metrics, status, invalid, num_steps, tips, ts = merged
+    status = np.asarray(status, dtype=np.int32)
+    reasons = tuple(
+        status_message(s) + (_INVALID if bad else "") for s, bad in zip(status, invalid)
+    )
+    summary = summarize(metrics, status, reasons, robot)
+    summary.update(
+        seed=seed,
+        t_final=t_final,
+        chunk=size,
+        devices=[str(d) for d in devices],
+        timing={
+            "compile_s": compile_s,
+            "run_s": run_s,
+            "maneuvers_per_s": n / run_s if run_s > 0 else None,
+            "num_steps_mean": float(np.mean(num_steps)),
+            "num_steps_max": int(np.max(num_steps)),
+        },
+    )
+    return MonteCarloResult(
+        samples=drawn,
+        metrics=metrics,
+        status=status,
+        reasons=reasons,
+        num_steps=np.asarray(num_steps),
+        ts=np.asarray(ts[0]),
+        tip_deflection=None if tips is None else np.asarray(tips),
+        robot=robot,
+        maneuver=maneuver,
+        seed=seed,
+        summary=summary,
+    )

@@ -1,0 +1,115 @@
+"""Figures of a tuning run: the loss history and the maneuver before and after tuning.
+
+Each function returns a ``matplotlib.figure.Figure`` (nothing is shown or saved here).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["plot_loss_history", "plot_maneuver_comparison"]
+
+_TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
+
+
+def _figure(**kwargs):
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
+def plot_loss_history(history: Sequence[Mapping], *, baseline: Sequence[float] | None = None,
+                      baseline_label: str = "random search (best so far)", title: str = ""):
+    """Loss and its terms per step (log scale), and the gradient norm.
+
+    Args:
+        history: rows with ``step``, ``loss``, the terms (``tracking``, ``elastic``,
+            ``effort``, ``limit``, ``terminal``) and ``grad_norm`` (history.csv's rows).
+        baseline: optional best-so-far loss of another tuner per evaluation (e.g. the
+            random search), drawn against the same x axis.
+        title: figure title.
+
+    Returns:
+        The Figure (two axes: losses, gradient norm).
+    """
+    fig = _figure(figsize=(8, 6), layout="constrained")
+    ax, ax_g = fig.subplots(2, 1, sharex=True, height_ratios=(3, 1))
+    steps = np.array([r["step"] for r in history], dtype=float)
+    loss = np.array([r["loss"] for r in history], dtype=float)
+    ax.semilogy(steps, loss, "k-", lw=2, label="loss (batch mean)")
+    for name in _TERMS:
+        if history and name in history[0]:
+            vals = np.array([r[name] for r in history], dtype=float)
+            if np.any(vals > 0):
+                ax.semilogy(steps, np.where(vals > 0, vals, np.nan), lw=1, label=name)
+    if baseline is not None:
+        b = np.asarray(baseline, dtype=float)
+        ax.semilogy(np.arange(1, b.size + 1), b, "k--", lw=1.5, label=baseline_label)
+    ax.set_ylabel("loss / weighted term")
+    ax.legend(fontsize=8, ncol=2)
+    ax.grid(True, which="both", alpha=0.3)
+    if title:
+        ax.set_title(title)
+    gnorm = np.array([r.get("grad_norm", np.nan) for r in history], dtype=float)
+    ax_g.semilogy(steps, gnorm, "C0-")
+    skipped = np.array([r.get("skipped", 0) for r in history], dtype=bool)
+    if np.any(skipped):
+        ax_g.plot(steps[skipped], np.ones(skipped.sum()), "rx", label="skipped update")
+        ax_g.legend(fontsize=8)
+    ax_g.set_ylabel("|gradient|")
+    ax_g.set_xlabel("step")
+    ax_g.grid(True, which="both", alpha=0.3)
+    return fig
+
+
+def plot_maneuver_comparison(before, after, *, labels: tuple[str, str] = ("paper gains", "tuned"),
+                             t_switch: tuple[float, float] | None = None, title: str = ""):
+    """The maneuver under two controllers: tracking error, tip deflections, inputs.
+
+    Args:
+        before, after: :class:`jaxflex.Trajectory` (or anything with ``ts``, ``y``,
+            ``y_ref``, ``tip_deflection`` and ``u``).
+        labels: legend labels of the two runs.
+        t_switch: the two switching times, s, drawn as vertical lines (default: read
+            from the trajectories' ``t_switch`` when they have one).
+        title: figure title.
+
+    Returns:
+        The Figure (three axes: ``|y - y_r|``, tip deflections, ``max_k |u_k|`` per group).
+    """
+    fig = _figure(figsize=(9, 8), layout="constrained")
+    ax_e, ax_w, ax_u = fig.subplots(3, 1, sharex=True)
+    if t_switch is None:
+        t_switch = tuple(float(getattr(tr, "t_switch", np.nan)) for tr in (before, after))
+    for k, (tr, lab, ls) in enumerate(zip((before, after), labels, ("--", "-"))):
+        ts = np.asarray(tr.ts)
+        err = np.linalg.norm(np.asarray(tr.y) - np.asarray(tr.y_ref), axis=1)
+        ax_e.semilogy(ts, np.maximum(err, 1e-16), ls, color=f"C{k}", label=lab)
+        tips = np.asarray(tr.tip_deflection)
+        for i in range(tips.shape[1]):
+            ax_w.plot(ts, tips[:, i], ls, color=f"C{k}", alpha=1.0 - 0.35 * i,
+                      label=f"{lab}, link {i + 1}")
+        u = np.abs(np.asarray(tr.u))
+        p = np.asarray(tr.y).shape[1]
+        ax_u.plot(ts, u[:, :2].max(axis=1), ls, color=f"C{k}", label=f"{lab}: thrust (N)")
+        ax_u.plot(ts, u[:, 2:p].max(axis=1), ls, color=f"C{k}", alpha=0.6,
+                  label=f"{lab}: joint torques (N m)")
+        if u.shape[1] > p:
+            ax_u.plot(ts, u[:, p:].max(axis=1), ls, color=f"C{k}", alpha=0.3,
+                      label=f"{lab}: link actuators (N m)")
+        t_s = t_switch[k]
+        if np.isfinite(t_s):
+            for ax in (ax_e, ax_w, ax_u):
+                ax.axvline(t_s, color=f"C{k}", lw=0.8, ls=":")
+    ax_e.set_ylabel("|y - y_r| (m, rad)")
+    ax_w.set_ylabel("tip deflection (m)")
+    ax_u.set_ylabel("max |u_k| per group")
+    ax_u.set_xlabel("t (s)")
+    for ax in (ax_e, ax_w, ax_u):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+    if title:
+        ax_e.set_title(title)
+    return fig

@@ -1,0 +1,319 @@
+"""Monte Carlo runner, metrics, plots and CLI (lean: 3 compiled programs in all).
+
+One compiled chunk program in this process (n = 8 in one chunk of 8) and two in a
+subprocess with two host CPU devices (chunk 4 on one device; chunk 4 over two
+devices), started first so the compilations overlap. A distribution that poisons
+some samples (NaN stiffness, so their solve never finishes) checks that failures
+are reported per sample and never abort the batch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflex as jf
+from jaxflex._cli import main as cli_main
+from jaxflex._metrics import SETTLE_TIP, Metrics, trajectory_metrics
+from jaxflex._montecarlo import (
+    AbstractScatter,
+    MonteCarloResult,
+    Scatter,
+    monte_carlo,
+    perturbations,
+    save_npz,
+)
+
+HERE = Path(__file__).resolve().parent
+
+# One configuration for every run (each distinct configuration compiles separately).
+N, SEED, T_FINAL = 8, 1, 0.5
+KW = dict(n_save=11, rtol=1e-6, atol=1e-9, max_steps=1000)
+STABILIZER, T_SWITCH = "composite", 0.25
+TOL = dict(rtol=1e-9, atol=1e-12)  # same samples computed in differently shaped batches
+
+
+class PoisonedScatter(AbstractScatter):
+    """The default scatter, but some samples are poisoned.
+
+    A draw ``v ~ U(0, 1)`` per sample: ``v < 0.2`` gets EI = NaN (an invalid input:
+    reported NONFINITE without being simulated); ``0.2 <= v < 0.45`` gets a 400 times
+    stiffer arm (20 times higher frequencies: its adaptive solve runs out of steps,
+    MAX_STEPS, while the others finish).
+    """
+
+    base: Scatter
+
+    def sample(self, key, robot, maneuver):
+        drawn = self.base.sample(key, robot, maneuver)
+        v = jax.random.uniform(jax.random.fold_in(key, 7919))
+        EI = jnp.where(v < 0.2, jnp.nan, jnp.where(v < 0.45, 400.0, 1.0) * drawn.robot.EI)
+        return eqx.tree_at(lambda s: s.robot.EI, drawn, EI)
+
+
+def problem():
+    robot = jf.Robot.paper()
+    controller = jf.paper_controller(robot, STABILIZER, t_switch=T_SWITCH)
+    return robot, controller, PoisonedScatter(Scatter())
+
+
+def run(chunk, devices=None, seed=SEED):
+    robot, controller, dist = problem()
+    return monte_carlo(robot, controller, N, seed=seed, t_final=T_FINAL, chunk=chunk,
+                       distribution=dist, devices=devices, progress=False, **KW)
+
+
+_SUBPROCESS = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    import jax
+    sys.path.insert(0, {tests!r})
+    import test_montecarlo as t
+    assert len(jax.devices()) == 2, jax.devices()
+    out = {{}}
+    for name, devices in (("one", jax.devices()[:1]), ("two", jax.devices())):
+        r = t.run(chunk=4, devices=devices)
+        out[name + "_status"] = r.status
+        out[name + "_steps"] = r.num_steps
+        out[name + "_tip"] = r.metrics.peak_tip_deflection
+        out[name + "_energy"] = r.metrics.residual_energy
+        out[name + "_y0"] = r.samples.maneuver.y0
+        out[name + "_EI"] = r.samples.robot.EI
+        out[name + "_chunk"] = np.asarray(r.summary["chunk"])
+    np.savez({path!r}, **out)
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    """Start the 2-device subprocess first (it compiles while this process does)."""
+    path = tmp_path_factory.mktemp("mc") / "two_devices.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SUBPROCESS.format(tests=str(HERE), path=str(path))],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    yield proc, path
+    if proc.poll() is None:
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def result(two_devices) -> MonteCarloResult:
+    return run(chunk=8)
+
+
+# ----------------------------------------------------------------------------- metrics
+def _synthetic_trajectory(robot, status=jf.Status.OK, settle=True):
+    T, p, n, m = 11, robot.p, robot.n, robot.m
+    ts = jnp.linspace(0.0, 1.0, T)
+    target = jnp.arange(p, dtype=float)
+    decay = jnp.where(ts >= 0.6, 0.0, 1.0)[:, None] if settle else jnp.ones((T, 1))
+    y = target + 0.01 * decay * jnp.ones(p)
+    z = jnp.concatenate([y, 1e-4 * decay * jnp.arange(1.0, robot.nq + 1)], axis=1)
+    zd = 0.01 * jnp.ones((T, n))
+    u = jnp.tile(jnp.arange(m, dtype=float), (T, 1)) * (1.0 + ts[:, None])
+    tips = z[:, robot.p:].reshape(T, robot.n_links, robot.n_modes) @ jnp.array([2.0, -2.0])
+    traj = jf.Trajectory(
+        ts=ts, z=z, zd=zd, xs=jnp.zeros((T, p)), u=u, y=y, y_ref=jnp.broadcast_to(target, y.shape),
+        tip_deflection=tips, cost=jnp.zeros(()), status=jnp.asarray(int(status), jnp.int32),
+        num_steps=jnp.asarray(10), num_rejected=jnp.asarray(0), t_switch=jnp.asarray(0.5),
+    )
+    return traj, jf.Maneuver.hold(target)
+
+
+def test_metrics_of_a_synthetic_trajectory():
+    robot = jf.Robot.paper()
+    metrics = eqx.filter_jit(trajectory_metrics)  # one compile serves the three calls
+    traj, man = _synthetic_trajectory(robot)
+    met = metrics(robot, man, traj)
+    assert isinstance(met, Metrics)
+    np.testing.assert_allclose(met.max_tracking_error, 0.01, rtol=1e-12)
+    np.testing.assert_allclose(met.final_error, 0.0, atol=1e-15)
+    assert float(met.settling_time) == pytest.approx(0.6)  # first save time inside for good
+    np.testing.assert_allclose(met.peak_tip_deflection, np.max(np.abs(traj.tip_deflection), 0))
+    u2 = np.sum(np.asarray(traj.u) ** 2, axis=1)
+    np.testing.assert_allclose(met.control_energy, np.trapezoid(u2, np.asarray(traj.ts)))
+    np.testing.assert_allclose(met.peak_input, np.arange(robot.m) * 2.0)
+    z, zd = traj.z[-1], traj.zd[-1]
+    M = np.asarray(jf.mass_matrix(robot, z))
+    qd = np.asarray(zd[robot.p:])
+    expected = float(jf.energy(robot, z, zd)[1]) + 0.5 * qd @ M[robot.p:, robot.p:] @ qd
+    assert float(met.residual_energy) == pytest.approx(expected, rel=1e-12)
+    assert SETTLE_TIP == 1e-3
+
+    never, _ = _synthetic_trajectory(robot, settle=False)
+    assert np.isinf(metrics(robot, man, never).settling_time)
+    failed, _ = _synthetic_trajectory(robot, status=jf.Status.NONFINITE)
+    for leaf in jax.tree.leaves(metrics(robot, man, failed)):
+        assert np.all(np.isnan(leaf))
+
+
+# ------------------------------------------------------------------------- validation
+def test_bad_arguments_raise_before_compiling():
+    robot, controller, _ = problem()
+    with pytest.raises(ValueError, match="EI"):
+        Scatter(EI=1.0)
+    with pytest.raises(ValueError, match="modal"):
+        Scatter(modal=-1e-3)
+    for kwargs, match in (
+        (dict(n=0), "n = 0"),
+        (dict(n=4, chunk=0), "chunk"),
+        (dict(n=4, seed=-1), "seed"),
+        (dict(n=4, t_final=-1.0), "t_final"),
+        (dict(n=4, distribution="uniform"), "distribution"),
+        (dict(n=4, throw=True), "throw"),
+        (dict(n=4, devices=[]), "devices"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            monte_carlo(robot, controller, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="paper maneuver"):
+        monte_carlo(jf.Robot.paper(n_links=3), controller, 4, progress=False)
+
+
+# ---------------------------------------------------------------------------- results
+def test_statuses_failures_and_summary(result):
+    assert result.n == N
+    bad = ~result.ok
+    EI = np.asarray(result.samples.robot.EI)[:, 0]
+    invalid = np.isnan(EI)
+    stiff = EI > 1000.0
+    assert invalid.any() and stiff.any() and result.ok.any(), "choose a SEED with all three"
+    np.testing.assert_array_equal(bad, invalid | stiff)
+    assert np.all(result.status[invalid] == jf.Status.NONFINITE)
+    assert np.all(result.status[stiff] == jf.Status.MAX_STEPS)
+    for leaf in jax.tree.leaves(result.metrics):  # NaN metrics for the failures only
+        leaf = np.asarray(leaf)
+        assert np.all(np.isnan(leaf[bad]))
+        assert not np.any(np.isnan(leaf[~bad]))
+    for i in range(N):
+        assert result.reasons[i].startswith(jf.status_message(result.status[i]))
+        assert ("non-finite" in result.reasons[i]) == invalid[i]
+    assert [i for i, _ in result.failures] == list(np.flatnonzero(bad))
+    s = result.summary
+    assert sum(s["counts"].values()) == N
+    assert s["counts"]["OK"] == int(result.ok.sum())
+    assert s["counts"]["MAX_STEPS"] == int(stiff.sum())
+    assert s["counts"]["NONFINITE"] == int(invalid.sum())
+    assert [f["index"] for f in s["failures"]] == list(np.flatnonzero(bad))
+    tip = s["metrics"]["peak_tip_deflection[link1]"]
+    assert tip["n_finite"] == int(result.ok.sum())
+    assert tip["p5"] <= tip["p50"] <= tip["p95"] <= tip["max"]
+    json.dumps(s, allow_nan=False)  # JSON-ready
+
+
+def test_samples_lie_in_the_scatter(result):
+    nominal = jf.Maneuver.paper()
+    dy0 = np.asarray(result.samples.maneuver.y0) - np.asarray(nominal.y0)
+    assert np.all(np.abs(dy0[:, :2]) <= 0.5) and np.all(np.abs(dy0[:, 2:]) <= np.deg2rad(5))
+    assert np.ptp(dy0[:, 0]) > 0  # the samples differ
+    ok = result.ok
+    rel = np.asarray(result.samples.robot.EI)[ok] / 60.0 - 1.0
+    assert np.all(np.abs(rel) <= 0.2)
+    rel_mass = np.asarray(result.samples.robot.link_mass) - 1.0
+    assert np.all(np.abs(rel_mass) <= 0.2) and np.ptp(rel_mass) > 0
+    pert = perturbations(result)
+    assert "EI[link1]" in pert and "y0[x0]" in pert and "zd0[q1]" in pert
+    # the tip deflection record is consistent with its peak metric
+    peak = np.max(np.abs(result.tip_deflection), axis=1)
+    np.testing.assert_allclose(peak[ok], result.metrics.peak_tip_deflection[ok])
+    assert np.all(np.isnan(result.tip_deflection[~np.isfinite(result.samples.robot.EI[:, 0])]))
+
+
+def test_same_seed_same_results_whatever_chunk_and_devices(result, two_devices):
+    proc, path = two_devices
+    log, _ = proc.communicate(timeout=900)
+    assert proc.returncode == 0, log[-3000:]
+    sub = np.load(path)
+    assert int(sub["one_chunk"]) == 4 and int(sub["two_chunk"]) == 4
+    for name in ("one", "two"):  # chunk 4 (1 or 2 devices) against chunk 8 (1 device)
+        np.testing.assert_array_equal(sub[f"{name}_status"], result.status)
+        np.testing.assert_array_equal(sub[f"{name}_steps"], result.num_steps)
+        np.testing.assert_allclose(sub[f"{name}_y0"], result.samples.maneuver.y0, **TOL)
+        np.testing.assert_allclose(sub[f"{name}_EI"], result.samples.robot.EI, **TOL)
+        np.testing.assert_allclose(sub[f"{name}_tip"], result.metrics.peak_tip_deflection,
+                                   **TOL)
+        np.testing.assert_allclose(sub[f"{name}_energy"], result.metrics.residual_energy,
+                                   **TOL)
+
+
+def test_another_seed_reuses_the_compiled_program(result):
+    again = run(chunk=8, seed=SEED + 1)
+    assert again.summary["timing"]["compile_s"] < 1.0  # cache hit: nothing recompiled
+    assert not np.allclose(again.samples.maneuver.y0, result.samples.maneuver.y0)
+
+
+# ------------------------------------------------------------------------ plots, files
+def test_plots(result):
+    from matplotlib.figure import Figure
+
+    from jaxflex._plot_montecarlo import (
+        plot_metric_histograms,
+        plot_metric_scatter,
+        plot_tip_envelope,
+    )
+
+    assert isinstance(plot_metric_histograms(result), Figure)
+    assert isinstance(plot_tip_envelope(result), Figure)
+    assert isinstance(plot_metric_scatter(result, "settling_time"), Figure)
+    with pytest.raises(ValueError, match="unknown"):
+        plot_metric_histograms(result, ["no_such_metric"])
+
+
+def test_save_npz(result, tmp_path):
+    save_npz(result, tmp_path / "r.npz")
+    data = np.load(tmp_path / "r.npz")
+    assert data["status"].shape == (N,)
+    assert data["metric/peak_tip_deflection[link2]"].shape == (N,)
+    assert data["robot/EI"].shape == (N, 2)
+    assert data["tip_deflection"].shape == (N, KW["n_save"], 2)
+    assert list(data["reasons"]) == list(result.reasons)
+
+
+def test_cli(result, tmp_path, monkeypatch, capsys):
+    from jaxflex import _cli_montecarlo, _montecarlo
+
+    assert _cli_montecarlo._STABILIZERS == jf.STABILIZERS
+    # user mistakes: one line, exit status 2, nothing compiled
+    assert cli_main(["montecarlo", "--n", "0"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert cli_main(["montecarlo", "--n", "4", "--out", str(blocker / "x")]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert cli_main(["montecarlo", "--n", "4", "--t-final", "2", "--out", str(tmp_path)]) == 2
+    assert "--t-switch" in capsys.readouterr().err  # 5 s default switch after t_final
+    # the writing path, with the simulation replaced by the fixture's result
+    seen = {}
+
+    def fake(robot, controller, n, **kwargs):
+        seen.update(kwargs, n=n, stabilizer=controller.stabilizer)
+        return result
+
+    monkeypatch.setattr(_montecarlo, "monte_carlo", fake)
+    out = tmp_path / "out"
+    argv = ["montecarlo", "--n", str(N), "--stabilizer", "velocity", "--seed", "5",
+            "--chunk", "4", "--t-final", "8", "--out", str(out), "--no-progress"]
+    assert cli_main(argv) == 0
+    assert seen["n"] == N and seen["seed"] == 5 and seen["chunk"] == 4
+    assert seen["t_final"] == 8.0 and seen["stabilizer"] == "velocity"
+    for name in ("results.npz", "summary.json", "histograms.png", "tip_envelope.png",
+                 "scatter.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["options"]["seed"] == 5
+    printed = capsys.readouterr().out
+    assert "MAX_STEPS" in printed and "NONFINITE" in printed

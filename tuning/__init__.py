@@ -1,0 +1,43 @@
+"""tuning: gradient-based tuning of jaxflex's paper controllers (uses only ``import jaxflex``).
+
+The closed-loop loss (``LossWeights``, ``closed_loop_loss``) is a smooth function of
+every gain and of the switching time, differentiated end to end through the
+simulation; ``Tuner`` minimizes it over batches of perturbed maneuvers with optax,
+with checkpoints and exact resume; ``random_search`` is a derivative-free baseline.
+"""
+
+import jaxflex as _jf  # noqa: F401  (turns on float64 before anything else)
+
+from ._checkpoint import CheckpointError as CheckpointError
+from ._checkpoint import load_checkpoint as load_checkpoint
+from ._checkpoint import save_checkpoint as save_checkpoint
+from ._loss import ADJOINTS as ADJOINTS
+from ._loss import TERMS as TERMS
+from ._loss import LossWeights as LossWeights
+from ._loss import RunningCost as RunningCost
+from ._loss import SimOptions as SimOptions
+from ._loss import closed_loop_loss as closed_loop_loss
+from ._loss import loss_terms as loss_terms
+from ._loss import make_adjoint as make_adjoint
+from ._loss import running_cost as running_cost
+from ._loss import simulate_with_loss as simulate_with_loss
+from ._loss import terms_from_weight_gradient as terms_from_weight_gradient
+from ._params import GROUPS as GROUPS
+from ._params import TUNABLE_STABILIZERS as TUNABLE_STABILIZERS
+from ._params import TunableParams as TunableParams
+from ._params import load_tuned as load_tuned
+from ._params import save_tuned as save_tuned
+from ._params import tuned_dict as tuned_dict
+from ._random_search import RandomSearchResult as RandomSearchResult
+from ._random_search import random_search as random_search
+from ._tuner import HISTORY_COLUMNS as HISTORY_COLUMNS
+from ._tuner import Batch as Batch
+from ._tuner import TuneConfig as TuneConfig
+from ._tuner import Tuner as Tuner
+from ._tuner import TuneResult as TuneResult
+from ._tuner import Uncertainty as Uncertainty
+from ._tuner import batch_loss as batch_loss
+from ._tuner import batch_value_and_grad as batch_value_and_grad
+from ._tuner import perturb as perturb
+from ._tuner import sample_batch as sample_batch
+from ._tuner import tune as tune

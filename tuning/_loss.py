@@ -1,0 +1,368 @@
+"""Closed-loop losses for gain tuning: weights, the running cost, the single-sample loss.
+
+The loss of one maneuver is
+
+    L = w_track ∫ |y - y_r|² dt                      (tracking error; m², rad²)
+      + w_elastic ∫ ½ qᵀ K1 q dt                      (elastic energy of the links; J)
+      + w_effort ∫ |u|² dt                            (control effort; N², (N m)²)
+      + w_limit ∫ Σ_k P(|u_k| - L_k) dt               (soft actuator limits)
+      + w_terminal |x(t_f) - x*|²                     (final state error, x = (z, zd))
+
+The integrals run over ``[t_from, t_final]`` (``t_from = 0`` by default) and are
+computed inside the ODE (the running cost of :func:`jaxflex.simulate`), so ``L`` is a
+smooth function of every gain and of the switching time ``t_s``.
+
+The actuator-limit term replaces the peak ``max_t |u_k|`` (not smooth in the gains,
+and only seen at save points) by a penalty integrated in time. By default it is the
+squared hinge ``P(x) = max(x, 0)²``: exactly zero inside the limits, continuously
+differentiable, growing like the squared excess above them. With a softness
+``w_k = softness L_k > 0`` it is the smooth ``P(x) = (w_k softplus(x / w_k))²``, which
+tends to the hinge as ``w_k -> 0`` but charges ``(0.69 w_k)²`` at the limit itself: a
+design that only touches its limits (as the paper design does, when the limits are its
+own peaks) would pay a cost that no gain can remove.
+
+Under nominal conditions (no initial error) the inverse phase ``[0, t_s]`` is fixed by
+the reference: tracking is exact and the effort and the vibration it excites do not
+depend on any gain except through ``t_s``. ``t_from`` lets the loss score only the
+stabilization, e.g. ``t_from = tau`` (the end of the reference).
+
+Every term is linear in its weight, so ``∂L/∂w_x`` is the unweighted term itself: the
+tuner reads the exact breakdown of the loss off the gradient it computes anyway
+(:func:`loss_terms`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+import jaxflex as jf
+
+__all__ = [
+    "ADJOINTS",
+    "LossWeights",
+    "RunningCost",
+    "SimOptions",
+    "TERMS",
+    "closed_loop_loss",
+    "loss_terms",
+    "make_adjoint",
+    "running_cost",
+    "simulate_with_loss",
+    "terms_from_weight_gradient",
+]
+
+#: Names of the loss terms, in the order of history.csv.
+TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
+
+#: Adjoints the tuner can use (see benchmarks/bench_gradients.py for the measurements).
+ADJOINTS = ("recursive", "direct")
+
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+class LossWeights(eqx.Module):
+    """Weights of the closed-loop loss (module docstring) and the actuator limits.
+
+    The defaults follow the paper's weighting of its LQR designs: unit weight on the
+    rigid output errors (the paper's ``Q = 1`` on ``y``), the links' vibration weighed
+    by its elastic energy (J) with unit weight, and a small effort weight that keeps the
+    gains from growing without bound (the paper's ``R = I`` is a design knob, not a
+    cost it reports). For the paper's composite design on the paper maneuver (20 s,
+    ``t_s = 5`` s) the unweighted integrals are: tracking 0.0029 (all after the
+    switch), elastic 0.206 before the switch and 7e-5 after, effort 2775 before and
+    0.012 after, terminal 6e-7. With the defaults the loss, 2.98, is thus dominated by
+    the inverse phase, which no gain changes on the nominal maneuver; use ``t_from``
+    (e.g. 5 s) to score the stabilization alone.
+
+    Attributes:
+        tracking: weight of ``∫ |y - y_r|² dt``, 1/(m² s) (rad for angles). Default 1.
+        elastic: weight of ``∫ ½ qᵀ K1 q dt``, 1/(J s). Default 1.
+        effort: weight of ``∫ |u|² dt``, 1/(N² s). Default 1e-3.
+        limit: weight of the actuator-limit penalty, 1/(N² s). Default 100.
+        terminal: weight of ``|x(t_f) - x*|²`` (positions and velocities), 1/m².
+            Default 1.
+        u_limit: actuator limits ``L_k`` on ``|u_k|``, N or N m, shape (m,) or scalar;
+            ``inf`` (the default) switches the penalty off for that input.
+        limit_softness: ``0`` (default) for the squared hinge, or the softness
+            ``w_k = limit_softness * L_k`` of the softplus penalty, a fraction of each
+            limit in (0, 1].
+        t_from: the integrals start at this time, s (default 0).
+
+    Raises:
+        ValueError: a weight that is not finite and > 0, a limit that is not > 0, a
+            softness outside [0, 1], or a negative ``t_from``.
+    """
+
+    tracking: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
+    elastic: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
+    effort: Float[Array, ""] = eqx.field(converter=_f64, default=1e-3)
+    limit: Float[Array, ""] = eqx.field(converter=_f64, default=100.0)
+    terminal: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
+    u_limit: Float[Array, "*m"] = eqx.field(converter=_f64, default=np.inf)
+    limit_softness: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+    t_from: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+
+    def __check_init__(self):
+        for name in TERMS:
+            value = getattr(self, name)
+            if np.ndim(value) != 0:
+                raise ValueError(f"LossWeights.{name} has shape {np.shape(value)}; expected ()")
+            if _is_concrete(value) and not (np.isfinite(value) and float(value) > 0):
+                raise ValueError(
+                    f"LossWeights.{name} = {float(value)!r}; expected a finite weight > 0"
+                )
+        if np.ndim(self.u_limit) > 1:
+            raise ValueError(
+                f"LossWeights.u_limit has shape {np.shape(self.u_limit)}; expected a scalar "
+                "or one limit per input, shape (m,)"
+            )
+        if _is_concrete(self.u_limit):
+            lim = np.asarray(self.u_limit)
+            if np.any(np.isnan(lim)) or np.any(lim <= 0):
+                raise ValueError(
+                    f"LossWeights.u_limit = {lim}; expected limits > 0 (N, N m) or inf (none)"
+                )
+        if _is_concrete(self.limit_softness):
+            s = float(self.limit_softness)
+            if not (np.isfinite(s) and 0 <= s <= 1):
+                raise ValueError(
+                    f"LossWeights.limit_softness = {s!r}; expected 0 (squared hinge) or a "
+                    "fraction in (0, 1]"
+                )
+        if _is_concrete(self.t_from):
+            t = float(self.t_from)
+            if not (np.isfinite(t) and t >= 0):
+                raise ValueError(f"LossWeights.t_from = {t!r} s; expected a time >= 0")
+
+    def check(self, robot: jf.Robot) -> None:
+        """Raise ``ValueError`` if ``u_limit`` does not fit ``robot``'s ``m`` inputs."""
+        if np.ndim(self.u_limit) == 1 and np.shape(self.u_limit) != (robot.m,):
+            raise ValueError(
+                f"LossWeights.u_limit has shape {np.shape(self.u_limit)}; expected a scalar "
+                f"or ({robot.m},), one limit per input of the robot"
+            )
+
+    def replace(self, **changes) -> LossWeights:
+        """A copy with some fields changed (validated), e.g. ``u_limit=peaks``."""
+        fields = {k: getattr(self, k) for k in (*TERMS, "u_limit", "limit_softness", "t_from")}
+        fields.update(changes)
+        return LossWeights(**fields)
+
+    def with_limits(self, u_limit) -> LossWeights:
+        """A copy with actuator limits ``u_limit`` (N, N m; scalar or (m,))."""
+        return self.replace(u_limit=u_limit)
+
+    def as_dict(self) -> dict:
+        """Plain-Python view (for JSON and fingerprints)."""
+        return {
+            **{name: float(getattr(self, name)) for name in TERMS},
+            "u_limit": np.asarray(self.u_limit).tolist(),
+            "limit_softness": float(self.limit_softness),
+            "t_from": float(self.t_from),
+        }
+
+
+def _limit_penalty(u, u_limit, softness):
+    """``Σ_k P(|u_k| - L_k)`` (module docstring); 0 for an infinite limit."""
+    u_limit = jnp.broadcast_to(u_limit, u.shape)
+    finite = jnp.isfinite(u_limit)
+    L = jnp.where(finite, u_limit, 1.0)  # placeholders keep the masked branches finite
+    x = jnp.abs(u) - L
+    soft = softness > 0
+    w = jnp.where(soft, softness, 1.0) * L
+    excess = jnp.where(soft, w * jax.nn.softplus(x / w), jnp.maximum(x, 0.0))
+    return jnp.sum(jnp.where(finite, excess**2, 0.0))
+
+
+class RunningCost(eqx.Module):
+    """``c(t, z, zd, u, y_ref)``, the integrand of the loss (a pytree, so ``jit`` traces
+    the weights instead of recompiling for each value).
+
+    Attributes:
+        weights: the :class:`LossWeights`.
+        k1: the modal stiffnesses ``diag K1``, N/m, shape (nq,).
+        p: the number of outputs (static).
+    """
+
+    weights: LossWeights
+    k1: Float[Array, " nq"]
+    p: int = eqx.field(static=True)
+
+    def rates(self, z, zd, u, y_ref) -> Float[Array, " 4"]:
+        """The unweighted integrands (tracking, elastic, effort, limit) at one instant."""
+        q = z[self.p :]
+        e = z[: self.p] - y_ref
+        return jnp.stack([
+            jnp.sum(e**2),
+            0.5 * jnp.sum(self.k1 * q**2),
+            jnp.sum(u**2),
+            _limit_penalty(u, self.weights.u_limit, self.weights.limit_softness),
+        ])
+
+    def __call__(self, t, z, zd, u, y_ref):
+        w = self.weights
+        r = self.rates(z, zd, u, y_ref)
+        rate = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2] + w.limit * r[3]
+        return jnp.where(t >= w.t_from, rate, 0.0)
+
+
+def running_cost(weights: LossWeights, robot: jf.Robot) -> RunningCost:
+    """The running cost of ``weights`` for ``robot`` (elastic energy from its ``K1``).
+
+    Works with a traced (perturbed) robot: ``K1`` is read off
+    :func:`jaxflex.stiffness_matrix`.
+    """
+    K = jf.stiffness_matrix(robot)
+    return RunningCost(weights=weights, k1=jnp.diagonal(K)[robot.p :], p=robot.p)
+
+
+def make_adjoint(name: str, checkpoints: int | None = None) -> diffrax.AbstractAdjoint:
+    """The diffrax adjoint called ``name`` (one of :data:`ADJOINTS`).
+
+    ``"recursive"``: ``RecursiveCheckpointAdjoint(checkpoints)`` (reverse mode through
+    the solver's steps with binomial checkpointing; ``checkpoints=None`` uses
+    ``log2(max_steps)`` of them). ``"direct"``: ``DirectAdjoint()``.
+    ``BacksolveAdjoint`` is not offered: jaxflex's solve uses a diffrax ``Event`` (its
+    divergence stop) and a right-hand side that closes over the gains, and
+    ``BacksolveAdjoint`` supports neither (see benchmarks/bench_gradients.py).
+    """
+    if name == "recursive":
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
+    if name == "direct":
+        return diffrax.DirectAdjoint()
+    raise ValueError(f"adjoint = {name!r}; expected one of {ADJOINTS}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimOptions:
+    """How each closed-loop simulation of the loss is run (all static; hashable).
+
+    Attributes:
+        t_final: horizon, s.
+        n_save: save points (the terminal state and the peak inputs are read there).
+        rtol, atol: step-size tolerances of the adaptive solver.
+        max_steps: step limit per phase.
+        adjoint: one of :data:`ADJOINTS`.
+        checkpoints: checkpoints of the recursive adjoint (``None``: diffrax's default).
+    """
+
+    t_final: float = 20.0
+    n_save: int = 101
+    rtol: float = 1e-7
+    atol: float = 1e-9
+    max_steps: int = 100_000
+    adjoint: str = "recursive"
+    checkpoints: int | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.t_final, (int, float)) and np.isfinite(self.t_final)
+                and self.t_final > 0):
+            raise ValueError(f"t_final = {self.t_final!r}; expected a positive number of s")
+        if not isinstance(self.n_save, (int, np.integer)) or self.n_save < 2:
+            raise ValueError(f"n_save = {self.n_save!r}; expected an integer >= 2")
+        for name in ("rtol", "atol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} = {v!r}; expected a positive tolerance")
+        if not isinstance(self.max_steps, (int, np.integer)) or self.max_steps < 1:
+            raise ValueError(f"max_steps = {self.max_steps!r}; expected a positive integer")
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"adjoint = {self.adjoint!r}; expected one of {ADJOINTS}")
+        if self.checkpoints is not None and (
+            not isinstance(self.checkpoints, (int, np.integer)) or self.checkpoints < 1
+        ):
+            raise ValueError(f"checkpoints = {self.checkpoints!r}; expected None or an int >= 1")
+
+
+def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions):
+    """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad)."""
+    cost = running_cost(weights, robot)
+    traj = jf.simulate(
+        robot, maneuver, controller, options.t_final, n_save=options.n_save,
+        rtol=options.rtol, atol=options.atol, max_steps=options.max_steps,
+        adjoint=make_adjoint(options.adjoint, options.checkpoints), running_cost=cost,
+        throw=False,
+    )
+    x_err = jnp.concatenate([traj.z[-1] - maneuver.target_state(robot), traj.zd[-1]])
+    terminal = jnp.sum(x_err**2)
+    loss = traj.cost + weights.terminal * terminal
+    # A failed run (step limit, divergence) has no meaningful loss: NaN, so that the
+    # tuner skips the update and says so.
+    loss = jnp.where(traj.status == jf.Status.OK, loss, jnp.nan)
+    return traj, loss, terminal
+
+
+def closed_loop_loss(params, robot: jf.Robot, maneuver: jf.Maneuver, weights: LossWeights,
+                     stabilizer: str, options: SimOptions = SimOptions()):
+    """The loss of one maneuver under the controller that ``params`` describes.
+
+    Pure and single-sample: ``jax.vmap`` it over maneuvers and robots, ``jax.grad`` it
+    with respect to ``params`` (and ``weights``).
+
+    Args:
+        params: a :class:`tuning.TunableParams` (unconstrained gains).
+        robot: the robot (may be a perturbed, traced one).
+        maneuver: the maneuver.
+        weights: the :class:`LossWeights`.
+        stabilizer: ``"composite"``, ``"decoupled"`` or ``"velocity"``; must be the
+            stabilizer of ``params``.
+        options: how the simulation is run (:class:`SimOptions`).
+
+    Returns:
+        ``(loss, terms)``: the scalar loss (NaN if the simulation failed) and a dict
+        with ``"running"`` (the weighted running part), ``"terminal"`` (the unweighted
+        terminal error ``|x(t_f) - x*|²``), ``"peak_u"`` (max over save points of
+        ``|u_k|``, shape (m,)) and ``"status"`` (a :class:`jaxflex.Status` code).
+        The exact per-term breakdown is :func:`loss_terms`.
+
+    Raises:
+        ValueError: ``stabilizer`` differs from the one ``params`` was built for.
+    """
+    if stabilizer != params.stabilizer:
+        raise ValueError(
+            f"stabilizer = {stabilizer!r}, but params were built for "
+            f"{params.stabilizer!r}"
+        )
+    controller = params.to_controller(robot)
+    traj, loss, terminal = simulate_with_loss(controller, robot, maneuver, weights, options)
+    terms = {
+        "running": traj.cost,
+        "terminal": terminal,
+        "peak_u": jnp.max(jnp.abs(traj.u), axis=0),
+        "status": traj.status,
+    }
+    return loss, terms
+
+
+def terms_from_weight_gradient(weights: LossWeights, grad_weights: LossWeights) -> dict:
+    """The weighted loss terms ``w_x ∂L/∂w_x`` (each term is linear in its weight)."""
+    return {name: getattr(weights, name) * getattr(grad_weights, name) for name in TERMS}
+
+
+def loss_terms(params, robot, maneuver, weights: LossWeights, stabilizer: str,
+               options: SimOptions = SimOptions()) -> dict:
+    """The exact breakdown of :func:`closed_loop_loss` into its weighted terms.
+
+    Each term is ``w_x ∂L/∂w_x`` (the loss is linear in each weight), so this costs one
+    gradient. Returns a dict over :data:`TERMS` plus ``"loss"`` (their sum).
+    """
+    def f(w):
+        return closed_loop_loss(params, robot, maneuver, w, stabilizer, options)
+
+    (loss, _), g = eqx.filter_value_and_grad(f, has_aux=True)(weights)
+    out = terms_from_weight_gradient(weights, g)
+    out["loss"] = loss
+    return out
