@@ -113,8 +113,22 @@ def install_prototype():
         v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
         return jnp.concatenate([gauss_solve_unrolled(D, v - a), u_f])
 
+    _ORIGINAL.setdefault("spd_solve", ctl._spd_solve)
+    _ORIGINAL.setdefault("inverse_control", ctl.inverse_control)
     ctl._spd_solve = chol_solve_unrolled
     ctl.inverse_control = inverse_control
+
+
+_ORIGINAL: dict = {}
+
+
+def uninstall_prototype():
+    """Undo :func:`install_prototype` (the lead's code again)."""
+    import jaxflex._controllers as ctl
+
+    if _ORIGINAL:
+        ctl._spd_solve = _ORIGINAL["spd_solve"]
+        ctl.inverse_control = _ORIGINAL["inverse_control"]
 
 
 def paper_problem(stabilizer="composite"):
@@ -209,15 +223,24 @@ def bench(args) -> dict:
         print(f"scipy baseline: wall {base['wall_time']:.3f} s  cpu {base['cpu_time']:.3f} s  "
               f"nfev {base['nfev']}", flush=True)
 
+    variants = ["lead", "prototype"] if args.compare_prototype else [
+        "prototype" if args.prototype else "lead"]
     for solver in args.solvers:
         for size in args.sizes:
-            for mode in (args.modes if size > 1 else ["vmap"]):
+            for mode, variant in [(m, v) for m in (args.modes if size > 1 else ["vmap"])
+                                  for v in variants]:
+                if variant == "prototype":
+                    install_prototype()
+                else:
+                    uninstall_prototype()
+                jax.clear_caches()  # no stale traces of the other variant
                 run, info = build_batched(robot, maneuver, controller, solver, size, mode=mode)
                 reps = args.repeats if size <= 16 else 1
                 t, traj = time_run(run, reps)
                 steps = np.asarray(traj.num_steps)
                 status = np.asarray(traj.status)
-                rec = dict(solver=solver, batch=size, mode=mode, **info, run_wall=t.wall,
+                rec = dict(solver=solver, batch=size, mode=mode, variant=variant, **info,
+                           run_wall=t.wall,
                            run_cpu=t.cpu, maneuvers_per_s_wall=size / t.wall,
                            maneuvers_per_s_cpu=size / t.cpu, steps_max=int(steps.max()),
                            steps_mean=float(steps.mean()), n_ok=int(np.sum(status == 0)),
@@ -277,6 +300,9 @@ def main(argv=None):
     ap.add_argument("--prototype", action="store_true",
                     help="monkeypatch the lead's solves with the unrolled prototypes "
                          "(see install_prototype)")
+    ap.add_argument("--compare-prototype", action="store_true",
+                    help="run every setting twice in this process: the lead's code, then "
+                         "the prototype")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     args = ap.parse_args(argv)
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
@@ -284,8 +310,6 @@ def main(argv=None):
     args.modes = [s for s in args.modes.split(",") if s]
     import jaxflex  # noqa: F401  (float64)
 
-    if args.prototype:
-        install_prototype()
     out = bench(args)
     out["prototype"] = bool(args.prototype)
     if args.json:

@@ -15,6 +15,9 @@ import time
 from pathlib import Path
 
 _STABILIZERS = ("composite", "decoupled", "velocity")
+#: Save points of the before/after simulations (plots and the peak |u_k|, which set the
+#: limits of the penalty): dense enough to catch the kick at the switch.
+_PLOT_N_SAVE = 2001
 
 
 def _positive_int(text):
@@ -168,7 +171,7 @@ def run(args) -> int:
     paper = jf.paper_controller(robot, args.stabilizer, args.t_switch)
     print(f"simulating the paper design ({args.stabilizer}, t_s = {args.t_switch} s) ...",
           flush=True)
-    before = jf.simulate(robot, maneuver, paper, args.t_final, n_save=401, rtol=args.rtol,
+    before = jf.simulate(robot, maneuver, paper, args.t_final, n_save=_PLOT_N_SAVE, rtol=args.rtol,
                          atol=args.rtol / 100)
     peaks_before = np.max(np.abs(np.asarray(before.u)), axis=0)
     weights = tuning.LossWeights(t_from=args.loss_from)
@@ -179,7 +182,7 @@ def run(args) -> int:
                        progress=not args.quiet)
     eval_before = tuner.evaluate(tuner.init_params)
     eval_after = tuner.evaluate(result.params)
-    after = jf.simulate(robot, maneuver, result.controller, args.t_final, n_save=401,
+    after = jf.simulate(robot, maneuver, result.controller, args.t_final, n_save=_PLOT_N_SAVE,
                         rtol=args.rtol, atol=args.rtol / 100, throw=False)
     peaks_after = np.max(np.abs(np.asarray(after.u)), axis=0)
 

@@ -25,7 +25,12 @@ sampled inputs and the tip deflections come back to the host.
 
 A sample whose simulation fails never aborts the batch: its metrics are NaN, its
 status (:class:`jaxflex.Status`) and the readable reason (:func:`jaxflex.status_message`)
-are reported, and it is counted in the summary.
+are reported, and it is counted in the summary. A sample whose drawn inputs are not
+finite is not simulated at all (the nominal problem runs in its slot, so that no NaN
+reaches the solver or the LQR, whose ``eqx.error_if`` would abort the whole batch);
+it is reported as ``NONFINITE`` with that reason. Known limit: a sample with FINITE
+inputs whose Riccati solve fails still raises for the whole batch (the LQR's
+``error_if``).
 
 GPU and several hosts
 ---------------------
