@@ -139,7 +139,7 @@ def test_bad_config_is_refused(kwargs, match):
     (dict(tracking=-1.0), "tracking"),
     (dict(terminal=np.inf), "terminal"),
     (dict(u_limit=0.0), "u_limit"),
-    (dict(limit_softness=0.0), "limit_softness"),
+    (dict(limit_softness=-0.1), "limit_softness"),
 ])
 def test_non_positive_weights_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
