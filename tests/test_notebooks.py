@@ -49,8 +49,6 @@ EXPECTED = ["01_reproduce_paper", "02_model", "03_monte_carlo", "04_tuning"]
 @pytest.mark.parametrize("name", EXPECTED)
 def test_the_notebook_exists(name):
     present = [p.stem for p in NOTEBOOKS]
-    if name == "04_tuning" and name not in present:
-        pytest.xfail("04_tuning is not written yet (issue 6 open; see the closing note)")
     assert name in present, present
 
 
