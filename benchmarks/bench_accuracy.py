@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -53,7 +54,13 @@ def main(argv=None):
     ap.add_argument("--no-scipy", dest="scipy", action="store_false",
                     help="skip the SciPy solutions (independent check and baseline)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
+    ap.add_argument("--cache", action="store_true",
+                    help="allow jaxflex's persistent compilation cache (default: off, so "
+                         "that compile times are real compiles, not cache loads)")
     args = ap.parse_args(argv)
+    if not args.cache:
+        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
+    args.solvers = [s for s in args.solvers.split(",") if s]
     import bench_throughput
 
     bench_throughput.SOLVERS.update(SOLVERS)
@@ -70,9 +77,10 @@ def main(argv=None):
         return (np.asarray(traj.tip_deflection[0]), np.asarray(traj.y[0]),
                 int(traj.num_steps[0]), int(traj.status[0]), t, comp)
 
-    ref_tip, ref_y, ref_steps, ref_status, _, _ = solve(args.reference)
+    ref_tip, ref_y, ref_steps, ref_status, t_ref, _ = solve(args.reference)
     assert ref_status == 0, ref_status
-    rec = {"setting": args.reference, "role": "reference", "steps": ref_steps}
+    rec = {"setting": args.reference, "role": "reference", "steps": ref_steps,
+           "run_cpu": t_ref.cpu, "run_wall": t_ref.wall}
     if args.scipy:
         import scipy_baseline as sb
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -390,7 +391,12 @@ def main(argv=None):
     ap.add_argument("--stabilizers", default="composite",
                     help="stabilizers whose simulate compile time section 3 measures")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
+    ap.add_argument("--cache", action="store_true",
+                    help="allow jaxflex's persistent compilation cache (default: off, so "
+                         "that compile times are real compiles, not cache loads)")
     args = ap.parse_args(argv)
+    if not args.cache:
+        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
     args.stabilizers = [s for s in args.stabilizers.split(",") if s]
     import jaxflex  # noqa: F401

@@ -63,6 +63,7 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "jax": jax.__version__,
         "devices": [str(d) for d in jax.devices()],
+        "compilation_cache": jax.config.jax_compilation_cache_dir,
     }
 
 
@@ -85,7 +86,39 @@ SOLVERS = {
     "fixed": (lambda d: d.Tsit5(), dict(dt=1e-3)),  # fixed-step Tsit5, dt = 1 ms
     "fixed4": (lambda d: d.Tsit5(), dict(dt=4e-3)),  # fixed-step Tsit5, dt = 4 ms
     "tight": (lambda d: d.Tsit5(), dict(rtol=1e-10, atol=1e-12)),
+    # PROTOTYPES of a change to the lead's _simulate.py: a PI step-size controller
+    # (diffrax.PIDController(pcoeff, icoeff)) instead of the default I controller.
+    "tsit5-pi33": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9, _pid=(0.3, 0.3))),
+    "tsit5-pi43": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9, _pid=(0.4, 0.3))),
 }
+
+
+class _patched_pid:
+    """Within the block, ``diffrax.PIDController`` gets default ``pcoeff``/``icoeff``
+    (the lead's ``_simulate`` builds its controller from ``diffrax.PIDController``)."""
+
+    def __init__(self, pid):
+        self.pid = pid
+
+    def __enter__(self):
+        import diffrax
+
+        self.original = diffrax.PIDController
+        if self.pid is not None:
+            p, i = self.pid
+            original = self.original
+
+            def patched(*args, **kwargs):
+                kwargs.setdefault("pcoeff", p)
+                kwargs.setdefault("icoeff", i)
+                return original(*args, **kwargs)
+
+            diffrax.PIDController = patched
+
+    def __exit__(self, *exc):
+        import diffrax
+
+        diffrax.PIDController = self.original
 
 
 def install_prototype():
@@ -150,6 +183,7 @@ def build_batched(robot, maneuver, controller, solver_name, batch, *, mode="vmap
 
     make, kw = SOLVERS[solver_name]
     kw = dict(kw, solver=make(diffrax), n_save=n_save, max_steps=100_000)
+    pid = kw.pop("_pid", None)
     params, static = eqx.partition((robot, controller), eqx.is_array)
 
     def one(man, params):
@@ -171,7 +205,7 @@ def build_batched(robot, maneuver, controller, solver_name, batch, *, mode="vmap
                                                          batch_size=k))
         else:
             raise ValueError(mode)
-    with Timer() as t_lower:
+    with Timer() as t_lower, _patched_pid(pid):  # the trace happens here
         lowered = fn.lower(man_in, params)
     with Timer() as t_comp:
         compiled = lowered.compile()
@@ -235,11 +269,12 @@ def bench(args) -> dict:
                     uninstall_prototype()
                 jax.clear_caches()  # no stale traces of the other variant
                 run, info = build_batched(robot, maneuver, controller, solver, size, mode=mode)
-                reps = args.repeats if size <= 16 else 1
+                reps = args.repeats if size <= 16 else args.big_repeats
                 t, traj = time_run(run, reps)
                 steps = np.asarray(traj.num_steps)
                 status = np.asarray(traj.status)
                 rec = dict(solver=solver, batch=size, mode=mode, variant=variant, **info,
+                           rejected_max=int(np.asarray(traj.num_rejected).max()),
                            run_wall=t.wall,
                            run_cpu=t.cpu, maneuvers_per_s_wall=size / t.wall,
                            maneuvers_per_s_cpu=size / t.cpu, steps_max=int(steps.max()),
@@ -268,8 +303,12 @@ def bench(args) -> dict:
             steps = np.asarray(res.num_steps)
             tm = res.summary["timing"]
             rec = dict(solver="tsit5", batch=size, mode="vmap-scatter",
-                       compile_wall=tm["compile_s"], run_wall=tm["run_s"],
-                       maneuvers_per_s_wall=size / tm["run_s"], steps_max=int(steps.max()),
+                       compile_wall=tm["compile_s"], compile_cpu=tm["compile_cpu_s"],
+                       run_wall=tm["run_s"], run_cpu=tm["run_cpu_s"],
+                       maneuvers_per_s_wall=size / tm["run_s"],
+                       maneuvers_per_s_cpu=size / tm["run_cpu_s"],
+                       sample_step_cpu_us=1e6 * tm["run_cpu_s"] / steps.max() / size,
+                       steps_max=int(steps.max()),
                        steps_mean=float(steps.mean()),
                        wasted_fraction=float(1.0 - steps.mean() / steps.max()),
                        n_ok=int(np.sum(res.ok)),
@@ -292,6 +331,7 @@ def main(argv=None):
                     help="batching: vmap, map (lax.map, sequential), mapK (lax.map over "
                          "vmapped groups of K); comma-separated (default vmap)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats for B <= 16 (3)")
+    ap.add_argument("--big-repeats", type=int, default=1, help="timed repeats for B > 16 (1)")
     ap.add_argument("--no-scipy", dest="scipy", action="store_false",
                     help="skip the SciPy baseline")
     ap.add_argument("--scipy-repeats", type=int, default=1, help="SciPy baseline repeats (1)")
@@ -304,7 +344,12 @@ def main(argv=None):
                     help="run every setting twice in this process: the lead's code, then "
                          "the prototype")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
+    ap.add_argument("--cache", action="store_true",
+                    help="allow jaxflex's persistent compilation cache (default: off, so "
+                         "that compile times are real compiles, not cache loads)")
     args = ap.parse_args(argv)
+    if not args.cache:
+        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
     args.solvers = [s for s in args.solvers.split(",") if s]
     args.modes = [s for s in args.modes.split(",") if s]

@@ -58,8 +58,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=0.05, help="Adam step size (log-gain units)")
     ap.add_argument("--rs-sigma", type=float, default=0.3, help="random search initial step")
     ap.add_argument("--n-save", type=int, default=101, help="save points per simulation")
-    ap.add_argument("--peak-n-save", type=int, default=2001,
-                    help="save points of the simulations that measure the peaks |u_k|")
+    ap.add_argument("--peak-n-save", type=int, default=20001,
+                    help="save points of the simulations that measure the peaks |u_k| (plus "
+                    "the instant after the switch)")
     ap.add_argument("--rtol", type=float, default=1e-7, help="ODE tolerance (atol = rtol/100)")
     ap.add_argument("--checkpoints", type=int, default=None,
                     help="checkpoints of the recursive adjoint (default: diffrax's)")
@@ -85,9 +86,8 @@ def main(argv=None) -> int:
     paper = jf.paper_controller(robot, "composite", 5.0)
 
     with Timer() as t_ref:
-        ref = jf.simulate(robot, maneuver, paper, tf, n_save=args.peak_n_save, rtol=args.rtol,
-                          atol=args.rtol / 100)
-        peaks_paper = np.max(np.abs(np.asarray(ref.u)), axis=0)
+        peaks_paper, ref = tn.peak_inputs(robot, maneuver, paper, tf, n_save=args.peak_n_save,
+                                          rtol=args.rtol, atol=args.rtol / 100)
     print(f"paper design simulated ({t_ref.wall:.1f} s incl. compile); peaks {peaks_paper}",
           flush=True)
     weights = tn.LossWeights(t_from=args.t_from).with_limits(peaks_paper)
@@ -114,9 +114,9 @@ def main(argv=None) -> int:
         result = tuner.run(args.steps, callback=show)
     loss_tuned = tuner.loss_value(result.params)
     terms_tuned = tuner.evaluate(result.params)
-    traj_tuned = jf.simulate(robot, maneuver, result.controller, tf, n_save=args.peak_n_save,
-                             rtol=args.rtol, atol=args.rtol / 100, throw=False)
-    peaks_tuned = np.max(np.abs(np.asarray(traj_tuned.u)), axis=0)
+    peaks_tuned, traj_tuned = tn.peak_inputs(robot, maneuver, result.controller, tf,
+                                             n_save=args.peak_n_save, rtol=args.rtol,
+                                             atol=args.rtol / 100, throw=False)
     step_times = np.array([r["time_s"] for r in result.history])
     print(f"tuned loss {loss_tuned:.6g} (paper {loss_paper:.6g}, ratio "
           f"{loss_tuned / loss_paper:.3f}); {t_tune.wall:.1f} s wall, {t_tune.cpu:.1f} s cpu",
@@ -128,9 +128,8 @@ def main(argv=None) -> int:
         rs = tn.random_search(tuner.loss_value, tuner.init_params, n_evals, sigma=args.rs_sigma,
                               seed=args.seed)
     rs_ctrl = rs.params.to_controller(robot)
-    traj_rs = jf.simulate(robot, maneuver, rs_ctrl, tf, n_save=args.peak_n_save, rtol=args.rtol,
-                          atol=args.rtol / 100, throw=False)
-    peaks_rs = np.max(np.abs(np.asarray(traj_rs.u)), axis=0)
+    peaks_rs, traj_rs = tn.peak_inputs(robot, maneuver, rs_ctrl, tf, n_save=args.peak_n_save,
+                                       rtol=args.rtol, atol=args.rtol / 100, throw=False)
     print(f"random search best {rs.loss:.6g} after {n_evals} evaluations ({t_rs.wall:.1f} s)",
           flush=True)
 

@@ -16,8 +16,9 @@ from pathlib import Path
 
 _STABILIZERS = ("composite", "decoupled", "velocity")
 #: Save points of the before/after simulations (plots and the peak |u_k|, which set the
-#: limits of the penalty): dense enough to catch the kick at the switch.
-_PLOT_N_SAVE = 2001
+#: limits of the penalty): dense enough to catch the kick at the switch (see
+#: tuning.peak_inputs).
+_PLOT_N_SAVE = 20001
 
 
 def _positive_int(text):
@@ -171,9 +172,9 @@ def run(args) -> int:
     paper = jf.paper_controller(robot, args.stabilizer, args.t_switch)
     print(f"simulating the paper design ({args.stabilizer}, t_s = {args.t_switch} s) ...",
           flush=True)
-    before = jf.simulate(robot, maneuver, paper, args.t_final, n_save=_PLOT_N_SAVE, rtol=args.rtol,
-                         atol=args.rtol / 100)
-    peaks_before = np.max(np.abs(np.asarray(before.u)), axis=0)
+    peaks_before, before = tuning.peak_inputs(robot, maneuver, paper, args.t_final,
+                                              n_save=_PLOT_N_SAVE, rtol=args.rtol,
+                                              atol=args.rtol / 100)
     weights = tuning.LossWeights(t_from=args.loss_from)
     if args.limits == "paper":
         weights = weights.with_limits(peaks_before)
@@ -182,9 +183,9 @@ def run(args) -> int:
                        progress=not args.quiet)
     eval_before = tuner.evaluate(tuner.init_params)
     eval_after = tuner.evaluate(result.params)
-    after = jf.simulate(robot, maneuver, result.controller, args.t_final, n_save=_PLOT_N_SAVE,
-                        rtol=args.rtol, atol=args.rtol / 100, throw=False)
-    peaks_after = np.max(np.abs(np.asarray(after.u)), axis=0)
+    peaks_after, after = tuning.peak_inputs(robot, maneuver, result.controller, args.t_final,
+                                            n_save=_PLOT_N_SAVE, rtol=args.rtol,
+                                            atol=args.rtol / 100, throw=False)
 
     tuning.save_tuned(
         out / "tuned.json", result.params,

@@ -27,10 +27,13 @@ A sample whose simulation fails never aborts the batch: its metrics are NaN, its
 status (:class:`jaxflex.Status`) and the readable reason (:func:`jaxflex.status_message`)
 are reported, and it is counted in the summary. A sample whose drawn inputs are not
 finite is not simulated at all (the nominal problem runs in its slot, so that no NaN
-reaches the solver or the LQR, whose ``eqx.error_if`` would abort the whole batch);
-it is reported as ``NONFINITE`` with that reason. Known limit: a sample with FINITE
-inputs whose Riccati solve fails still raises for the whole batch (the LQR's
-``error_if``).
+reaches the solver, where a NaN state makes the adaptive controller reject steps
+until ``max_steps`` while the whole vmapped batch waits); it is reported as
+``NONFINITE`` with that reason. Known limit: the LQR checks its result with
+``eqx.error_if``; jaxflex asks equinox for ``EQX_ON_ERROR=nan`` (a failed Riccati
+solve then gives NaN gains and the sample fails alone), but if equinox was imported
+before jaxflex, or ``EQX_ON_ERROR=raise`` is set, a sample with finite inputs whose
+Riccati solve fails raises for the whole batch.
 
 GPU and several hosts
 ---------------------
@@ -436,8 +439,7 @@ def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
         key = jax.random.fold_in(jax.random.key(seed), index)
         drawn = scatter.sample(key, robot, maneuver)
         # A sample with a non-finite input is not simulated: the nominal problem runs in
-        # its place (so no solver or LQR sees a NaN: jaxflex.lqr's error_if would abort
-        # the whole batch) and the sample is reported as NONFINITE.
+        # its place (no NaN reaches the solver or the LQR) and it is reported NONFINITE.
         leaves = jax.tree.leaves(eqx.filter(drawn, eqx.is_inexact_array))
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
         fallback = Sample(robot=robot, maneuver=_fill_like(maneuver, drawn.maneuver, robot))
@@ -499,8 +501,9 @@ def monte_carlo(
             ``atol``, ``solver``, ``dt``, ``max_steps``, ...).
 
     Returns:
-        A :class:`MonteCarloResult`; ``summary["timing"]`` holds the compile time,
-        the run time and the throughput (maneuvers/s after compilation).
+        A :class:`MonteCarloResult`; ``summary["timing"]`` holds the compile and run
+        times (wall clock and process CPU, s) and the throughput (maneuvers/s of wall
+        clock after compilation).
 
     Raises:
         ValueError: malformed arguments (before anything is compiled or integrated).
@@ -558,7 +561,7 @@ def monte_carlo(
     bar = tqdm(total=n, unit="maneuvers", disable=not progress, dynamic_ncols=True,
                smoothing=0.3)
     bar.set_description("compiling")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cache_key = _cache_key(static, params, t_final, save_tips, simulate_kwargs, devices, size)
     compiled = _COMPILED.get(cache_key) if cache_key is not None else None
     if compiled is None:
@@ -569,12 +572,12 @@ def monte_carlo(
             _COMPILED[cache_key] = compiled
             while len(_COMPILED) > _CACHE_SIZE:
                 _COMPILED.pop(next(iter(_COMPILED)))
-    compile_s = time.perf_counter() - t0
+    compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     bar.set_description("simulating")
     bar.reset(total=n)  # the rate and ETA count from here, not from the compile
 
     outputs = []
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     pending = None
     for c in range(n_chunks):
         out = compiled(_global_array(indices_of(c), batch_sharding), seed_dev, params_dev)
@@ -584,7 +587,7 @@ def monte_carlo(
         pending = (out, min(size, n - c * size))
     outputs.append(_to_host(pending[0]))
     bar.update(pending[1])
-    run_s = time.perf_counter() - t1
+    run_s, run_cpu_s = time.perf_counter() - t1, time.process_time() - c1
     bar.close()
 
     merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outputs)
@@ -601,7 +604,9 @@ def monte_carlo(
         devices=[str(d) for d in devices],
         timing={
             "compile_s": compile_s,
+            "compile_cpu_s": compile_cpu_s,
             "run_s": run_s,
+            "run_cpu_s": run_cpu_s,
             "maneuvers_per_s": n / run_s if run_s > 0 else None,
             "num_steps_mean": float(np.mean(num_steps)),
             "num_steps_max": int(np.max(num_steps)),

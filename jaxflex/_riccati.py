@@ -430,7 +430,7 @@ def lyapunov(A: Float[ArrayLike, "n n"], Q: Float[ArrayLike, "n n"]) -> Float[Ar
             inf or ``A`` is not Hurwitz.
         RuntimeError: At run time (also under ``jit``), if the iteration fails and the
             solution would be non-finite, e.g. a traced ``A`` that is not Hurwitz (the
-            ``eqx.error_if`` error, as in `care`).
+            ``eqx.error_if`` error, as in `care`; NaN instead in equinox's ``nan`` mode).
     """
     A, Q = _as_array(A), _as_array(Q)
     _check_square("A", A)
@@ -484,7 +484,11 @@ def care(
             ``eqx.error_if`` error (``equinox.EquinoxRuntimeError``; under an outer
             ``jax.jit`` JAX re-raises it as its own runtime error, or as a ``ValueError``,
             with the same message). Under ``vmap`` it is raised if any batch element
-            fails.
+            fails. This is equinox's ``EQX_ON_ERROR=raise`` mode; in the ``nan`` mode
+            that jaxflex selects by default (see the package docstring), the failed
+            result is NaN instead (every entry of ``K``, ``S`` and ``E``; only the
+            failing elements under ``vmap``), so that one failing sample of a batch
+            does not abort the others.
     """
     A, B, Q, R = (_as_array(x) for x in (A, B, Q, R))
     _check_lqr_args(A, B, Q, R)

@@ -1,8 +1,13 @@
 """Tests of the pure-JAX CARE / LQR / Lyapunov solvers against SciPy and finite differences."""
 
 import functools
+import os
 import re
+import subprocess
+import sys
+import textwrap
 
+import equinox._config
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -387,6 +392,23 @@ def test_shape_errors_raised_under_jit():
         lqr_jit(_A, np.ones((4, 2)), _Q, _R)
 
 
+def _assert_fails_loudly(fn, message):
+    """A run-time solver failure under ``jit`` is never a silent wrong number.
+
+    What it becomes depends on equinox's ``EQX_ON_ERROR``, read when equinox is first
+    imported (jaxflex asks for ``nan``, see ``jaxflex/__init__.py``): ``raise`` gives an
+    error with ``message`` (JAX re-raises the callback error as RuntimeError or
+    ValueError depending on the path); ``nan`` makes every entry of the result NaN.
+    """
+    mode = equinox._config.EQX_ON_ERROR  # the mode equinox actually uses in this process
+    if mode == "nan":
+        leaves = jax.tree.leaves(jax.block_until_ready(fn()))
+        assert leaves and all(bool(np.all(np.isnan(np.asarray(x)))) for x in leaves), leaves
+    else:
+        with pytest.raises((RuntimeError, ValueError), match=message):
+            jax.block_until_ready(fn())
+
+
 def test_lyapunov_bad_inputs():
     with pytest.raises(ValueError, match=r"\bA\b.*shape"):
         lyapunov(np.ones((2, 3)), np.eye(2))
@@ -397,8 +419,8 @@ def test_lyapunov_bad_inputs():
     with pytest.raises(ValueError, match=r"\bQ\b.*finite"):
         lyapunov(-np.eye(2), _with(np.eye(2), (0, 1), np.nan))
     # Traced, so the concrete check cannot run: the run-time check does.
-    with pytest.raises((RuntimeError, ValueError), match="lyapunov: the solve failed"):
-        jax.jit(lyapunov)(np.diag([-1.0, 0.5, -2.0]), np.eye(3)).block_until_ready()
+    _assert_fails_loudly(lambda: jax.jit(lyapunov)(np.diag([-1.0, 0.5, -2.0]), np.eye(3)),
+                         "lyapunov: the solve failed")
 
 
 @pytest.mark.parametrize(
@@ -411,6 +433,25 @@ def test_lyapunov_bad_inputs():
     ids=["not-stabilizable", "A-nan", "R-negative"],
 )
 def test_failure_under_jit_is_not_silent(args):
-    # JAX re-raises the callback error as RuntimeError or ValueError depending on the path.
-    with pytest.raises((RuntimeError, ValueError), match="CARE solve failed"):
-        lqr_jit(*args).K.block_until_ready()
+    _assert_fails_loudly(lambda: lqr_jit(*args), "CARE solve failed")
+
+
+def test_failure_under_jit_raises_in_raise_mode():
+    """The same failure in a fresh interpreter with ``EQX_ON_ERROR=raise``: the run-time
+    check raises with its message (the in-process tests run in jaxflex's ``nan`` mode)."""
+    code = textwrap.dedent("""
+        import jax, numpy as np
+        import jaxflex as jf
+        A = np.diag([1.0, 1.0, 2.0]); B = np.array([[1.0], [0.0], [0.0]])
+        try:
+            jax.jit(jf.lqr)(A, B, np.eye(3), np.eye(1)).K.block_until_ready()
+        except Exception as e:
+            print("RAISED", type(e).__name__, str(e).replace("\\n", " ")[:2000])
+        else:
+            print("NO ERROR")
+    """)
+    env = {**os.environ, "EQX_ON_ERROR": "raise", "JAXFLEX_COMPILATION_CACHE": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "RAISED" in out.stdout and "CARE solve failed" in out.stdout, out.stdout[-2000:]

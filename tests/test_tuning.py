@@ -74,8 +74,7 @@ def test_checkpoint_from_another_configuration_is_refused(runs):
     with pytest.raises(tn.CheckpointError, match="another configuration"):
         other.run(STEPS + 1, checkpoint_dir=runs["dir_full"], resume=True)
     robot, maneuver, weights = tiny_problem()
-    heavier = tn.Tuner(robot, maneuver, config(), weights=tn.LossWeights(
-        effort=2e-3, u_limit=weights.u_limit))
+    heavier = tn.Tuner(robot, maneuver, config(), weights=weights.replace(effort=2e-3))
     with pytest.raises(tn.CheckpointError, match="another configuration"):
         heavier.restore(runs["dir_full"])
 
@@ -140,6 +139,7 @@ def test_bad_config_is_refused(kwargs, match):
     (dict(terminal=np.inf), "terminal"),
     (dict(u_limit=0.0), "u_limit"),
     (dict(limit_softness=-0.1), "limit_softness"),
+    (dict(t_from=-1.0), "t_from"),
 ])
 def test_non_positive_weights_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -19,6 +19,7 @@ from ._loss import SimOptions as SimOptions
 from ._loss import closed_loop_loss as closed_loop_loss
 from ._loss import loss_terms as loss_terms
 from ._loss import make_adjoint as make_adjoint
+from ._loss import peak_inputs as peak_inputs
 from ._loss import running_cost as running_cost
 from ._loss import simulate_with_loss as simulate_with_loss
 from ._loss import terms_from_weight_gradient as terms_from_weight_gradient
@@ -37,7 +38,10 @@ from ._tuner import Tuner as Tuner
 from ._tuner import TuneResult as TuneResult
 from ._tuner import Uncertainty as Uncertainty
 from ._tuner import batch_loss as batch_loss
+from ._tuner import batch_value as batch_value
 from ._tuner import batch_value_and_grad as batch_value_and_grad
+from ._tuner import default_optimizer as default_optimizer
 from ._tuner import perturb as perturb
 from ._tuner import sample_batch as sample_batch
+from ._tuner import scale_by_group as scale_by_group
 from ._tuner import tune as tune

@@ -53,6 +53,7 @@ __all__ = [
     "closed_loop_loss",
     "loss_terms",
     "make_adjoint",
+    "peak_inputs",
     "running_cost",
     "simulate_with_loss",
     "terms_from_weight_gradient",
@@ -366,3 +367,26 @@ def loss_terms(params, robot, maneuver, weights: LossWeights, stabilizer: str,
     out = terms_from_weight_gradient(weights, g)
     out["loss"] = loss
     return out
+
+
+def peak_inputs(robot: jf.Robot, maneuver: jf.Maneuver, controller, t_final: float, *,
+                n_save: int = 20001, **simulate_kwargs):
+    """Peak ``|u_k|`` of one run, measured on a dense grid plus the instant after the switch.
+
+    The stabilizer's inputs jump at ``t_s`` (the LQR's kick) and can peak within a few
+    ms of it: the paper robot's composite loop has a mode near 190 Hz, and the peak of
+    its first link actuator is 0.208 N m at ``t_s + 2.5`` ms, against 0.126 on a 5 ms
+    grid. The save times are ``n_save`` equally spaced points (default 20001: 0.5 ms
+    over 10 s; converged to 1e-4 there) plus ``t_s + 1e-9`` s.
+    Use it to set :class:`LossWeights` limits from a reference design (otherwise that
+    design pays the penalty for its own, unseen, peaks).
+
+    Returns:
+        ``(peaks, trajectory)``: peaks (m,) in N and N m, and the :class:`jaxflex.Trajectory`.
+    """
+    ts = np.linspace(0.0, float(t_final), int(n_save))
+    t_s = controller.switch_time() if hasattr(controller, "switch_time") else None
+    extra = float(t_final) if t_s is None else min(float(t_s) + 1e-9, float(t_final))
+    ts = np.sort(np.append(ts, extra))
+    traj = jf.simulate(robot, maneuver, controller, t_final, ts=ts, **simulate_kwargs)
+    return np.max(np.abs(np.asarray(traj.u)), axis=0), traj

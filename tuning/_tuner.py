@@ -49,8 +49,10 @@ __all__ = [
     "batch_loss",
     "batch_value",
     "batch_value_and_grad",
+    "default_optimizer",
     "perturb",
     "sample_batch",
+    "scale_by_group",
     "tune",
 ]
 
@@ -199,6 +201,40 @@ batch_value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(batch_loss, has_
 batch_value = eqx.filter_jit(batch_loss)
 
 
+def scale_by_group(scales: dict[str, float]) -> optax.GradientTransformation:
+    """An optax transformation that multiplies the updates of some fields of
+    :class:`TunableParams` (e.g. ``{"switch_logit": 0.1}``) by fixed factors."""
+    for name, factor in scales.items():
+        if name not in TunableParams.__dataclass_fields__ or name in ("stabilizer", "t_bounds"):
+            raise ValueError(f"scale_by_group: {name!r} is not a parameter field")
+        if not (np.isfinite(factor) and factor > 0):
+            raise ValueError(f"scale_by_group: factor of {name!r} = {factor!r}; expected > 0")
+
+    def init(params):
+        return optax.EmptyState()
+
+    def update(updates, state, params=None):
+        names = tuple(k for k in scales if getattr(updates, k) is not None)
+        if names:
+            updates = eqx.tree_at(lambda u: tuple(getattr(u, k) for k in names), updates,
+                                  tuple(getattr(updates, k) * scales[k] for k in names))
+        return updates, state
+
+    return optax.GradientTransformation(init, update)
+
+
+def default_optimizer(learning_rate: float, switch_scale: float = 0.1):
+    """Adam, with the steps of the switching time's logit scaled by ``switch_scale``.
+
+    Adam moves every parameter by about ``learning_rate`` per step whatever its
+    gradient. For the log-gains that is a relative change of the gain; for the logit
+    ``s`` of ``t_s`` it is ``0.25 (t_hi - t_lo) learning_rate`` s, e.g. 0.1 s per step
+    at 0.05 and a 9 s range: too coarse for a loss whose inputs jump at ``t_s``.
+    """
+    return optax.chain(optax.adam(learning_rate),
+                       scale_by_group({"switch_logit": switch_scale}))
+
+
 @eqx.filter_jit
 def _apply_update(optimizer, grads, opt_state, params):
     updates, opt_state = optimizer.update(grads, opt_state, params)
@@ -220,6 +256,8 @@ class TuneConfig:
         seed: seed of the batch sampling.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
             the log-gains (0.05 = about 5% per step).
+        switch_lr_scale: factor on the steps of the switching time's logit in the
+            default optimizer (:func:`default_optimizer`). Default 0.1.
         checkpoint_every: write a checkpoint every this many steps (and at the end).
         optimizer_name: a label of the optimizer, part of the fingerprint (give one
             when passing your own optax transformation).
@@ -233,6 +271,7 @@ class TuneConfig:
     uncertainty: Uncertainty = Uncertainty()
     seed: int = 0
     learning_rate: float = 0.05
+    switch_lr_scale: float = 0.1
     checkpoint_every: int = 10
     optimizer_name: str = "adam"
 
@@ -247,6 +286,8 @@ class TuneConfig:
             )
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate = {self.learning_rate!r}; expected > 0")
+        if not (np.isfinite(self.switch_lr_scale) and self.switch_lr_scale > 0):
+            raise ValueError(f"switch_lr_scale = {self.switch_lr_scale!r}; expected > 0")
         if not isinstance(self.checkpoint_every, (int, np.integer)) or self.checkpoint_every < 1:
             raise ValueError(
                 f"checkpoint_every = {self.checkpoint_every!r}; expected an integer >= 1"
@@ -301,7 +342,8 @@ class Tuner:
         config: a :class:`TuneConfig`.
         weights: the :class:`LossWeights` (default: the documented defaults).
         optimizer: any ``optax.GradientTransformation``; default
-            ``optax.adam(config.learning_rate)``.
+            :func:`default_optimizer` (Adam, ``config.learning_rate``, the switching
+            time's steps scaled by ``config.switch_lr_scale``).
         init: the starting gains: a :class:`TunableParams`, a
             :class:`jaxflex.PaperController`, or ``None`` for the paper's gains with
             ``t_switch = config.t_switch``.
@@ -326,7 +368,7 @@ class Tuner:
             raise ValueError(f"weights = {weights!r}; expected a tuning.LossWeights")
         weights.check(robot)
         if optimizer is None:
-            optimizer = optax.adam(config.learning_rate)
+            optimizer = default_optimizer(config.learning_rate, config.switch_lr_scale)
         if not isinstance(optimizer, optax.GradientTransformation):
             raise ValueError(f"optimizer = {optimizer!r}; expected an optax.GradientTransformation")
         if init is None:
