@@ -105,10 +105,7 @@ def main(argv=None):
                **_errors(tip, y, ref_tip, ref_y)}
         out["results"].append(rec)
         print(json.dumps(rec), flush=True)
-    out["machine_end"] = machine_info()["uptime"]
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
-    return 0
+    return bench_throughput.finish(out, args.json, indent=1)
 
 
 if __name__ == "__main__":

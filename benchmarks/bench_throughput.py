@@ -67,6 +67,14 @@ def machine_info() -> dict:
     }
 
 
+def finish(out: dict, path: str | None, indent: int = 2) -> int:
+    """Stamp the end-of-run load on ``out``, write it to ``path`` (if given) as JSON."""
+    out["machine_end"] = machine_info()["uptime"]
+    if path:
+        Path(path).write_text(json.dumps(out, indent=indent))
+    return 0
+
+
 class Timer:
     """Wall clock and process CPU time of a block."""
 
@@ -297,12 +305,16 @@ def bench(args) -> dict:
         import jaxflex as jf
         from jaxflex._montecarlo import monte_carlo
 
-        for size in [s for s in args.sizes if s > 1]:
-            res = monte_carlo(robot, controller, size, chunk=size, seed=0, progress=False,
-                              save_tips=False, rtol=1e-6, atol=1e-9)
+        sizes = ([int(s) for s in args.scatter_sizes.split(",") if s]
+                 if args.scatter_sizes else [s for s in args.sizes if s > 1])
+        for size in sizes:
+            res = monte_carlo(robot, controller, size, chunk=args.chunk or size, seed=0,
+                              progress=True, save_tips=False, rtol=1e-6, atol=1e-9)
             steps = np.asarray(res.num_steps)
             tm = res.summary["timing"]
             rec = dict(solver="tsit5", batch=size, mode="vmap-scatter",
+                       chunk=args.chunk or size, devices=len(jax.devices()),
+                       status_counts=res.summary.get("counts"),
                        compile_wall=tm["compile_s"], compile_cpu=tm["compile_cpu_s"],
                        run_wall=tm["run_s"], run_cpu=tm["run_cpu_s"],
                        maneuvers_per_s_wall=size / tm["run_s"],
@@ -337,6 +349,12 @@ def main(argv=None):
     ap.add_argument("--scipy-repeats", type=int, default=1, help="SciPy baseline repeats (1)")
     ap.add_argument("--scatter", action="store_true",
                     help="also run monte_carlo batches (scattered samples) of each size > 1")
+    ap.add_argument("--scatter-sizes", default=None,
+                    help="sizes of the monte_carlo batches (default: --sizes > 1)")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="monte_carlo chunk (default: the whole batch in one chunk); the "
+                         "chunk is spread over every device JAX sees, e.g. with "
+                         "XLA_FLAGS=--xla_force_host_platform_device_count=2")
     ap.add_argument("--prototype", action="store_true",
                     help="monkeypatch the lead's solves with the unrolled prototypes "
                          "(see install_prototype)")

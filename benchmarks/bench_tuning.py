@@ -66,6 +66,9 @@ def main(argv=None) -> int:
                     help="checkpoints of the recursive adjoint (default: diffrax's)")
     ap.add_argument("--t-from", type=float, default=5.0,
                     help="the loss integrates from this time, s (0: the whole maneuver)")
+    ap.add_argument("--t-bounds", default="4.9,19",
+                    help="bounds of the switching time t_lo,t_hi, s; keep t_lo near --t-from "
+                         "so that a switch before it cannot hide tracking error from the loss")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results to this file")
     ap.add_argument("--results", default=None, help="append a section to this RESULTS.md")
@@ -81,7 +84,9 @@ def main(argv=None) -> int:
     tf = args.t_final
     options = tn.SimOptions(t_final=tf, n_save=args.n_save, rtol=args.rtol, atol=args.rtol / 100,
                             checkpoints=args.checkpoints)
+    t_bounds = tuple(float(t) for t in args.t_bounds.split(","))
     config = tn.TuneConfig(stabilizer="composite", options=options, t_switch=5.0, batch_size=1,
+                           t_bounds=t_bounds,
                            seed=args.seed, learning_rate=args.lr, checkpoint_every=10**9)
     paper = jf.paper_controller(robot, "composite", 5.0)
 

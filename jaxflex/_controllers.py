@@ -28,6 +28,7 @@ import numpy as np
 
 from ._checks import _show, check_finite, check_shape, is_concrete
 from ._custom_types import Array, Float, PyTree
+from ._linalg import gauss_solve
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver, reference
 from ._mechanics import (
@@ -127,6 +128,34 @@ def closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared):
     return plant.acceleration(u), u
 
 
+class Prepared(AbstractController):
+    """``inner`` with its :meth:`~AbstractController.prepare` result computed beforehand.
+
+    ``monte_carlo`` solves each sample's LQR in one single-device program and
+    simulates the samples in another, spread over the devices: the gains travel as
+    ``prepared`` (internal).
+    """
+
+    inner: AbstractController
+    prepared: PyTree
+
+    @property
+    def uses_inverse(self) -> bool:
+        return self.inner.uses_inverse
+
+    def prepare(self, robot, maneuver):
+        return self.prepared
+
+    def control(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
+        return self.inner.control(phase, t, z, zd, xs, robot, maneuver, prepared, plant)
+
+    def switch_time(self):
+        return self.inner.switch_time()
+
+    def check(self, robot, maneuver, t_final):
+        self.inner.check(robot, maneuver, t_final)
+
+
 class OpenLoop(AbstractController):
     """An input law ``u = fn(t, z, zd)`` (open loop or any state feedback), one phase.
 
@@ -162,7 +191,7 @@ def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant: Plant):
     e, ed = z[:p] - y_r, zd[:p] - yd_r
     lam = lambda_e
     v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
-    u_r = jnp.linalg.solve(D, v - a)
+    u_r = gauss_solve(D, v - a)[0]  # elementwise, no LAPACK call (see _linalg)
     return jnp.concatenate([u_r, u_f])
 
 

@@ -26,12 +26,12 @@ holds the independent autodiff-of-quadrature formulation this is tested against.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_state
 from ._custom_types import Array, Float
+from ._linalg import cholesky_solve
 from ._modes import cantilever_roots, modal_integrals
 from ._robot import Robot, validate_robot
 
@@ -255,13 +255,13 @@ def _slopes(xi, lengths, n_modes: int):
 
 
 def _spd_solve(M, b):
-    """Solve ``M x = b`` for symmetric positive definite ``M`` (Cholesky); ``b`` (n,) or (n, k).
+    """Solve ``M x = b`` for symmetric positive definite ``M``; ``b`` (n,) or (n, k).
 
-    LAPACK's Cholesky was measured against a column-unrolled pure-jnp Cholesky for
-    the paper robot (n = 9): faster both for one state and under ``vmap``, and
-    quicker to compile (see benchmarks/RESULTS.md).
+    An unrolled elementwise Cholesky (:func:`jaxflex._linalg.cholesky_solve`), not
+    LAPACK: under ``vmap`` over several CPU devices jaxlib's batched LAPACK calls
+    deadlock (see that module), and benchmarks/RESULTS.md measures the two.
     """
-    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), b)
+    return cholesky_solve(M, b)
 
 
 def _generalized_forces(robot: Robot, z, zd, u) -> Array:

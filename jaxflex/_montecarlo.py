@@ -7,8 +7,8 @@ the samples depend on the seed and their index only, never on the chunk size, th
 number of devices or the number of hosts. A :class:`Scatter` (or any
 :class:`AbstractScatter`) turns the key into a perturbed ``(robot, maneuver)``: the
 robot is changed with ``eqx.tree_at``; the controller keeps its weights and
-solves its gains (the LQR of ``jaxflex.paper_controller``) inside the simulation,
-for the perturbed robot and target, so every sample is a robot designed with the
+solves its gains (the LQR of ``jaxflex.paper_controller``) for the perturbed robot
+and target, so every sample is a robot designed with the
 same recipe. (The plant and the controller's model are the same perturbed robot:
 this is a scatter of designs, not a model-mismatch study.)
 
@@ -16,12 +16,19 @@ How a batch runs
 ----------------
 The ``n`` samples are cut into chunks of ``chunk`` samples (rounded up to a multiple
 of the device count; the last chunk is padded by repeating its last index, and the
-padding is dropped afterwards), so one compiled program serves every chunk. Each
-chunk is ``jax.vmap`` of the single-sample function (sample, simulate, metrics),
-spread over a 1-D :class:`jax.sharding.Mesh` of the devices with ``jax.shard_map``:
-every device runs its own slice of the batch, with its own adaptive ``while_loop``
-(no cross-device reduction at each solver step). Only the metrics, statuses, the
-sampled inputs and the tip deflections come back to the host.
+padding is dropped afterwards), so two compiled programs serve every chunk:
+
+1. the draw, ``jax.vmap`` of (sample, controller gains) on the default device: the
+   samples and their LQR gains (Riccati solves, a small part of the work);
+2. the simulation, ``jax.vmap`` of (simulate, metrics), spread over a 1-D
+   :class:`jax.sharding.Mesh` of the devices with ``jax.shard_map``: every device
+   runs its own slice of the batch, with its own adaptive ``while_loop`` (no
+   cross-device reduction at each solver step).
+
+They are apart because batched LAPACK calls (the Riccati solver's) can deadlock
+jaxlib when several CPU devices run them at once (jaxflex/_linalg.py); the
+simulation has none (its small solves are elementwise). Only the metrics, statuses,
+the sampled inputs and the tip deflections come back to the host.
 
 A sample whose simulation fails never aborts the batch: its metrics are NaN, its
 status (:class:`jaxflex.Status`) and the readable reason (:func:`jaxflex.status_message`)
@@ -42,8 +49,9 @@ lists the GPUs and the mesh spans them. For several hosts, call
 ``jax.distributed.initialize()`` (coordinator address, number of processes and
 process id, or the cluster's environment) at the top of the SAME script on every
 host, before any other JAX call; ``jax.devices()`` then lists the devices of all
-hosts, every host builds the same global index array (``jax.make_array_from_callback``
-fills in its own shards), each device simulates its slice, and the results are
+hosts, every host draws the same chunk (samples and gains, on its default device;
+they depend on ``(seed, index)`` only), ``jax.make_array_from_callback`` hands each
+device its slice, each device simulates it, and the results are
 gathered to every host with ``multihost_utils.process_allgather``. Because the
 samples depend on ``(seed, index)`` only, the answer is the same on 1 CPU, 8 GPUs
 or 4 hosts.
@@ -62,7 +70,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._checks import _show, check_finite, is_concrete
-from ._controllers import AbstractController
+from ._controllers import AbstractController, Prepared
 from ._custom_types import Array, Float, Int
 from ._maneuver import Maneuver
 from ._metrics import Metrics, metric_names, trajectory_metrics
@@ -431,8 +439,14 @@ def _where(pred, a, b):
         ) from None
 
 
-def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
-    """The jitted chunk program: indices (B,) -> per-sample outputs, sharded over ``mesh``."""
+def _make_prepare_fn(static):
+    """The jitted per-chunk draw: indices (B,) -> samples and their controller gains.
+
+    It runs on ONE device, apart from the simulation: the gains come from the LQR
+    (Riccati solves, batched LAPACK under ``vmap``), and jaxlib's batched LAPACK on
+    several CPU devices at once can deadlock (see jaxflex/_linalg.py). The simulation
+    program that follows has no LAPACK call and is the one spread over the devices.
+    """
 
     def one(index, seed, params):
         robot, maneuver, controller, scatter = eqx.combine(params, static)
@@ -444,21 +458,34 @@ def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
         fallback = Sample(robot=robot, maneuver=_fill_like(maneuver, drawn.maneuver, robot))
         safe = _where(finite, drawn, fallback)
-        traj = simulate(safe.robot, safe.maneuver, controller, t_final, throw=False,
-                        **simulate_kwargs)
+        gains = controller.prepare(safe.robot, safe.maneuver)
+        return drawn, finite, safe, gains
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+
+
+def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
+    """The jitted chunk program: samples and gains (B,) -> per-sample outputs, sharded
+    over ``mesh``."""
+
+    def one(finite, safe, gains, params):
+        controller = eqx.combine(params, static)[2]
+        traj = simulate(safe.robot, safe.maneuver, Prepared(controller, gains), t_final,
+                        throw=False, **simulate_kwargs)
         status = jnp.where(finite, traj.status, Status.NONFINITE).astype(jnp.int32)
         traj = eqx.tree_at(lambda t: t.status, traj, status)
         metrics = trajectory_metrics(safe.robot, safe.maneuver, traj)
         tips = jnp.where(finite, traj.tip_deflection, jnp.nan) if save_tips else None
-        return drawn, metrics, status, ~finite, traj.num_steps, tips, traj.ts
+        return metrics, status, traj.num_steps, tips, traj.ts
 
-    def local(indices, seed, params):
-        return jax.vmap(one, in_axes=(0, None, None))(indices, seed, params)
+    def local(finite, safe, gains, params):
+        return jax.vmap(one, in_axes=(0, 0, 0, None))(finite, safe, gains, params)
 
     sharded = jax.shard_map(
         local,
         mesh=mesh,
-        in_specs=(PartitionSpec(_BATCH), PartitionSpec(), PartitionSpec()),
+        in_specs=(PartitionSpec(_BATCH), PartitionSpec(_BATCH), PartitionSpec(_BATCH),
+                  PartitionSpec()),
         out_specs=PartitionSpec(_BATCH),
         check_vma=False,
     )
@@ -550,7 +577,7 @@ def monte_carlo(
     batch_sharding = NamedSharding(mesh, PartitionSpec(_BATCH))
     replicated = NamedSharding(mesh, PartitionSpec())
     params_dev = jax.tree.map(lambda x: _global_array(np.asarray(x), replicated), params)
-    seed_dev = _global_array(np.asarray(seed, dtype=np.uint32), replicated)
+    seed_host = np.asarray(seed, dtype=np.uint32)
 
     def indices_of(c):
         idx = np.arange(c * size, (c + 1) * size)
@@ -565,9 +592,17 @@ def monte_carlo(
     cache_key = _cache_key(static, params, t_final, save_tips, simulate_kwargs, devices, size)
     compiled = _COMPILED.get(cache_key) if cache_key is not None else None
     if compiled is None:
+        draw_fn = _make_prepare_fn(static)
+        draw = draw_fn.lower(indices_of(0), seed_host, params).compile()
+        drawn0 = jax.eval_shape(draw_fn, indices_of(0), seed_host, params)
         fn = _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh)
-        compiled = fn.lower(_global_array(indices_of(0), batch_sharding), seed_dev,
-                            params_dev).compile()
+        sim = fn.lower(
+            *jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                         sharding=batch_sharding),
+                          drawn0[1:]),
+            params_dev,
+        ).compile()
+        compiled = (draw, sim)
         if cache_key is not None:
             _COMPILED[cache_key] = compiled
             while len(_COMPILED) > _CACHE_SIZE:
@@ -579,14 +614,25 @@ def monte_carlo(
     outputs = []
     t1, c1 = time.perf_counter(), time.process_time()
     pending = None
+    draw, sim = compiled
+
+    def fetch(pending):
+        (drawn, finite), out, count = pending
+        metrics, status, num_steps, tips, ts = _to_host(out)
+        outputs.append((drawn, metrics, status, ~finite, num_steps, tips, ts))
+        bar.update(count)
+
     for c in range(n_chunks):
-        out = compiled(_global_array(indices_of(c), batch_sharding), seed_dev, params_dev)
+        # The draw runs on this process's default device (every process draws the same
+        # chunk: the samples depend on (seed, index) only); the simulation is spread
+        # over the mesh.
+        drawn, finite, safe, gains = jax.device_get(draw(indices_of(c), seed_host, params))
+        out = sim(*jax.tree.map(lambda x: _global_array(np.asarray(x), batch_sharding),
+                                (finite, safe, gains)), params_dev)
         if pending is not None:  # fetch the previous chunk while this one runs
-            outputs.append(_to_host(pending[0]))
-            bar.update(pending[1])
-        pending = (out, min(size, n - c * size))
-    outputs.append(_to_host(pending[0]))
-    bar.update(pending[1])
+            fetch(pending)
+        pending = ((drawn, finite), out, min(size, n - c * size))
+    fetch(pending)
     run_s, run_cpu_s = time.perf_counter() - t1, time.process_time() - c1
     bar.close()
 

@@ -1,0 +1,95 @@
+"""Small dense solves written out in elementwise ``jnp`` (no LAPACK custom calls).
+
+The closed-loop right-hand side solves two small systems per evaluation: the mass
+matrix ``M`` (SPD, n = 3 + N + N n_e, 9 for the paper robot) against ``[f0, E]``, and
+the decoupling matrix ``D`` (p x p, 5 for the paper robot) in the inverse controller.
+
+Why not ``jax.scipy.linalg.cho_solve`` / ``jnp.linalg.solve``:
+
+* Under ``vmap`` on the CPU, jaxlib (0.10) runs a batched LAPACK call through its
+  ``ParallelBatchMap``, which farms the batch out to XLA's intra-op thread pool and
+  blocks until it is done. When several CPU devices run at once (``monte_carlo``
+  over ``--xla_force_host_platform_device_count=2`` on a 2-core machine), every pool
+  thread is a device's executor blocked in that wait, and the process deadlocks (seen
+  in ``jax::LuDecomposition`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``).
+  Elementwise code has no such call: under ``vmap`` the batch is just the vectorized
+  axis of each operation, on any backend.
+* The sizes are static and tiny, so the elimination unrolls at trace time into a few
+  hundred fused elementwise operations (benchmarks/RESULTS.md measures the cost
+  against LAPACK).
+
+Both functions are differentiable like any ``jnp`` code.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def cholesky_solve(M, b):
+    """Solve ``M x = b`` for a symmetric positive definite ``M`` (n, n); ``b`` (n,) or (n, k).
+
+    Column-oriented Cholesky ``M = L Lᵀ`` unrolled over the static ``n``, then the two
+    triangular solves. A matrix that is not positive definite gives NaN (the square
+    root of a negative pivot), as LAPACK's ``potrf`` reports failure.
+    """
+    n = M.shape[-1]
+    rows = jnp.arange(n)
+    cols = []  # cols[j] = column j of L (zero above the diagonal)
+    for j in range(n):
+        s = M[:, j]
+        for k in range(j):
+            s = s - cols[k] * cols[k][j]
+        d = jnp.sqrt(s[j])
+        cols.append(jnp.where(rows >= j, s / d, 0.0))
+    vector = b.ndim == 1
+    B = b[:, None] if vector else b
+    y = []  # forward substitution, L y = b (rows of y)
+    for i in range(n):
+        s = B[i]
+        for k in range(i):
+            s = s - cols[k][i] * y[k]
+        y.append(s / cols[i][i])
+    x = [None] * n  # back substitution, Lᵀ x = y
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - cols[i][k] * x[k]
+        x[i] = s / cols[i][i]
+    X = jnp.stack(x)
+    return X[:, 0] if vector else X
+
+
+def gauss_solve(A, b):
+    """Solve ``A x = b`` (A (n, n), b (n,)) by Gauss elimination with partial pivoting.
+
+    Returns:
+        ``(x, det)``: the solution (n,) and ``det A`` (from the pivots and the row
+        swaps), so that a caller checking the health of ``A`` pays no second
+        factorization. A singular ``A`` gives inf/NaN in ``x`` and a ``det`` of 0 or NaN
+        (test it with ``~(|det| > tol)``).
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    Ab = jnp.concatenate([A, b[:, None]], axis=1)
+    det = jnp.ones((), A.dtype)
+    for j in range(n):
+        below = jnp.where(rows >= j, jnp.abs(Ab[:, j]), -1.0)
+        piv = jnp.argmax(below)
+        # Swap rows j and piv with one-hot masks (elementwise, no gather).
+        at_piv = (rows == piv)[:, None]
+        at_j = (rows == j)[:, None]
+        row_piv = jnp.sum(jnp.where(at_piv, Ab, 0.0), axis=0)
+        row_j = Ab[j]
+        Ab = jnp.where(at_j, row_piv[None, :], jnp.where(at_piv, row_j[None, :], Ab))
+        pivot = Ab[j, j]
+        det = det * jnp.where(piv == j, pivot, -pivot)
+        factors = jnp.where(rows > j, Ab[:, j] / pivot, 0.0)
+        Ab = Ab - factors[:, None] * Ab[j][None, :]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = Ab[i, n]
+        for k in range(i + 1, n):
+            s = s - Ab[i, k] * x[k]
+        x[i] = s / Ab[i, i]
+    return jnp.stack(x), det

@@ -1,0 +1,76 @@
+"""The elementwise small solves of jaxflex/_linalg.py against NumPy's LAPACK."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflex  # noqa: F401  (float64)
+from jaxflex._linalg import cholesky_solve, gauss_solve
+
+RTOL = 1e-12  # relative to the condition-scaled size of the answer
+
+
+def _spd(n, seed):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, n))
+    return X @ X.T + 0.1 * np.eye(n), rng.standard_normal((n, 3))
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 9, 14])
+def test_cholesky_solve_matches_numpy(n):
+    M, b = _spd(n, n)
+    scale = np.linalg.cond(M) * np.abs(np.linalg.solve(M, b)).max()
+    np.testing.assert_allclose(cholesky_solve(M, b), np.linalg.solve(M, b), atol=RTOL * scale)
+    np.testing.assert_allclose(cholesky_solve(M, b[:, 0]), np.linalg.solve(M, b[:, 0]),
+                               atol=RTOL * scale)
+
+
+def test_cholesky_of_an_indefinite_matrix_is_nan():
+    out = cholesky_solve(np.diag([1.0, -1.0, 2.0]), np.ones(3))
+    assert np.isnan(np.asarray(out)).any()
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 8])
+def test_gauss_solve_matches_numpy(n):
+    rng = np.random.default_rng(10 + n)
+    A, b = rng.standard_normal((n, n)), rng.standard_normal(n)
+    x, det = gauss_solve(A, b)
+    scale = np.linalg.cond(A) * np.abs(np.linalg.solve(A, b)).max()
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), atol=RTOL * scale)
+    np.testing.assert_allclose(det, np.linalg.det(A), rtol=1e-12)
+
+
+def test_gauss_solve_needs_and_does_pivoting():
+    """A zero leading entry: elimination without row swaps would divide by zero."""
+    A = np.array([[0.0, 2.0, 1.0], [1.0, 1.0, 0.0], [3.0, 0.0, 1.0]])
+    b = np.array([1.0, 2.0, 3.0])
+    x, det = gauss_solve(A, b)
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-14)
+    np.testing.assert_allclose(det, np.linalg.det(A), rtol=1e-14)
+
+
+def test_singular_matrix_is_reported_by_det():
+    A = np.array([[1.0, 2.0], [2.0, 4.0]])
+    _, det = gauss_solve(A, np.ones(2))
+    assert not abs(float(det)) > 1e-12
+
+
+def test_vmap_and_grad_agree_with_lapack():
+    rng = np.random.default_rng(3)
+    A = jnp.asarray(rng.standard_normal((4, 5, 5)) + 3 * np.eye(5))
+    b = jnp.asarray(rng.standard_normal((4, 5)))
+    np.testing.assert_allclose(jax.vmap(lambda a, c: gauss_solve(a, c)[0])(A, b),
+                               jnp.linalg.solve(A, b[..., None])[..., 0], rtol=1e-12)
+    M = jnp.einsum("bij,bkj->bik", A, A)
+    np.testing.assert_allclose(jax.vmap(cholesky_solve)(M, b),
+                               jnp.linalg.solve(M, b[..., None])[..., 0], rtol=1e-11)
+    g_ours = jax.grad(lambda a: jnp.sum(gauss_solve(a, b[0])[0] ** 2))(A[0])
+    g_lapack = jax.grad(lambda a: jnp.sum(jnp.linalg.solve(a, b[0]) ** 2))(A[0])
+    np.testing.assert_allclose(g_ours, g_lapack, rtol=1e-10)
+    # The Cholesky reads the lower triangle only: compare along symmetric directions.
+    S = rng.standard_normal((5, 5))
+    S = S + S.T
+    g_ours = jax.grad(lambda m: jnp.sum(cholesky_solve(m, b[0]) ** 2))(M[0])
+    g_lapack = jax.grad(lambda m: jnp.sum(jnp.linalg.solve(m, b[0]) ** 2))(M[0])
+    np.testing.assert_allclose(jnp.vdot(g_ours, S), jnp.vdot(g_lapack, S), rtol=1e-9)
