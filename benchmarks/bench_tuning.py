@@ -6,11 +6,14 @@ composite LQR, starting from the paper's gains (``Q``, ``R`` diagonals, ``lambda
 the paper design's peak ``|u_k|`` on this maneuver (so the penalty keeps the tuned
 peaks at or below the paper's). Nominal maneuver only (batch 1).
 
-The loss scores ``[--t-from, t_final]`` (default from 5 s, the end of the reference):
-on the nominal maneuver the inverse phase is fixed by the reference (exact tracking;
-its effort and the vibration it excites depend on no gain), and with the defaults it
-makes up > 99% of the loss counted from 0 (tuning/_loss.py). The loss from 0 is
-reported too.
+The loss scores ``[t_from, t_final]`` with ``t_from`` = the earliest switching time
+allowed (``--t-bounds``, default 4.9 s): on the nominal maneuver the inverse phase is
+fixed by the reference (exact tracking; its effort and the vibration it excites depend
+on no gain), and with the defaults it makes up > 99% of the loss counted from 0
+(tuning/_loss.py). Starting the loss at the earliest possible switch, not later,
+matters: a first run scored from 5 s with ``t_s`` free in [4.9, 19] switched at
+4.98 s and hid the cost of its first 20 ms from the loss (its loss counted from 0
+ROSE). The loss from 0 is reported too.
 
 1. Gradient tuner: ``--steps`` Adam steps (``--lr``), one gradient each.
 2. Derivative-free baseline: ``tuning.random_search`` ((1+1)-ES, one-fifth rule) with
@@ -64,11 +67,13 @@ def main(argv=None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-7, help="ODE tolerance (atol = rtol/100)")
     ap.add_argument("--checkpoints", type=int, default=None,
                     help="checkpoints of the recursive adjoint (default: diffrax's)")
-    ap.add_argument("--t-from", type=float, default=5.0,
-                    help="the loss integrates from this time, s (0: the whole maneuver)")
+    ap.add_argument("--t-from", type=float, default=None,
+                    help="the loss integrates from this time, s (default: t_lo of "
+                         "--t-bounds; 0: the whole maneuver)")
     ap.add_argument("--t-bounds", default="4.9,19",
-                    help="bounds of the switching time t_lo,t_hi, s; keep t_lo near --t-from "
-                         "so that a switch before it cannot hide tracking error from the loss")
+                    help="bounds of the switching time t_lo,t_hi, s")
+    ap.add_argument("--limit-weight", type=float, default=None,
+                    help="weight of the actuator-limit penalty (default: LossWeights')")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results to this file")
     ap.add_argument("--results", default=None, help="append a section to this RESULTS.md")
@@ -85,6 +90,8 @@ def main(argv=None) -> int:
     options = tn.SimOptions(t_final=tf, n_save=args.n_save, rtol=args.rtol, atol=args.rtol / 100,
                             checkpoints=args.checkpoints)
     t_bounds = tuple(float(t) for t in args.t_bounds.split(","))
+    if args.t_from is None:
+        args.t_from = t_bounds[0]
     config = tn.TuneConfig(stabilizer="composite", options=options, t_switch=5.0, batch_size=1,
                            t_bounds=t_bounds,
                            seed=args.seed, learning_rate=args.lr, checkpoint_every=10**9)
@@ -96,6 +103,8 @@ def main(argv=None) -> int:
     print(f"paper design simulated ({t_ref.wall:.1f} s incl. compile); peaks {peaks_paper}",
           flush=True)
     weights = tn.LossWeights(t_from=args.t_from).with_limits(peaks_paper)
+    if args.limit_weight is not None:
+        weights = weights.replace(limit=args.limit_weight)
     weights_from_0 = weights.replace(t_from=0.0)
     tuner = tn.Tuner(robot, maneuver, config, weights=weights)
 

@@ -12,6 +12,12 @@ Why not ``jax.scipy.linalg.cho_solve`` / ``jnp.linalg.solve``:
   over ``--xla_force_host_platform_device_count=2`` on a 2-core machine), every pool
   thread is a device's executor blocked in that wait, and the process deadlocks (seen
   in ``jax::LuDecomposition`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``).
+  The same happens on ONE device when a program holds two independent batched
+  LAPACK calls that the runtime starts at once (two vmapped ``trsm`` of a
+  1024-sample LQR, each waiting for the pool the other holds). So the simulation has
+  no LAPACK call at all, and the LQR gains of a batch are solved one sample at a
+  time (``lax.map``) before the vmapped simulation (``simulate_batch``,
+  ``monte_carlo``).
   Elementwise code has no such call: under ``vmap`` the batch is just the vectorized
   axis of each operation, on any backend.
 * The sizes are static and tiny, so the elimination unrolls at trace time into a few

@@ -18,16 +18,18 @@ The ``n`` samples are cut into chunks of ``chunk`` samples (rounded up to a mult
 of the device count; the last chunk is padded by repeating its last index, and the
 padding is dropped afterwards), so two compiled programs serve every chunk:
 
-1. the draw, ``jax.vmap`` of (sample, controller gains) on the default device: the
-   samples and their LQR gains (Riccati solves, a small part of the work);
+1. the draw, ``jax.lax.map`` of (sample, controller gains) on the default device:
+   the samples and their LQR gains (Riccati solves, one sample at a time, a small
+   part of the work);
 2. the simulation, ``jax.vmap`` of (simulate, metrics), spread over a 1-D
    :class:`jax.sharding.Mesh` of the devices with ``jax.shard_map``: every device
    runs its own slice of the batch, with its own adaptive ``while_loop`` (no
    cross-device reduction at each solver step).
 
-They are apart because batched LAPACK calls (the Riccati solver's) can deadlock
-jaxlib when several CPU devices run them at once (jaxflex/_linalg.py); the
-simulation has none (its small solves are elementwise). Only the metrics, statuses,
+They are apart, and the draw is sequential, because batched LAPACK calls (the
+Riccati solver's, under ``vmap``) can deadlock jaxlib 0.10 on the CPU when two run
+at once, on two devices or within one program (jaxflex/_linalg.py); the simulation
+has none (its small solves are elementwise). Only the metrics, statuses,
 the sampled inputs and the tip deflections come back to the host.
 
 A sample whose simulation fails never aborts the batch: its metrics are NaN, its
@@ -461,7 +463,15 @@ def _make_prepare_fn(static):
         gains = controller.prepare(safe.robot, safe.maneuver)
         return drawn, finite, safe, gains
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    # lax.map, not vmap: a vmapped LQR makes batched LAPACK calls, and jaxlib runs two
+    # of them at once on a 2-thread pool into a deadlock even on ONE device (seen with
+    # a 1024-sample chunk: two ``trsm`` calls, each waiting in ``ParallelBatchMap`` for
+    # the pool the other holds). One sample at a time, each call has a batch of one.
+    # The LQR is a few ms per sample, against about 0.2 s per simulated sample.
+    def draw(indices, seed, params):
+        return jax.lax.map(lambda i: one(i, seed, params), indices)
+
+    return jax.jit(draw)
 
 
 def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):

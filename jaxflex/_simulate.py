@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_finite, is_concrete
-from ._controllers import AbstractController, OpenLoop, closed_loop, solve_plant
+from ._controllers import AbstractController, OpenLoop, Prepared, closed_loop, solve_plant
 from ._custom_types import Array, Float, Int
 from ._linalg import gauss_solve
 from ._maneuver import Maneuver, reference
@@ -423,10 +423,24 @@ def simulate_batch(
 @eqx.filter_jit
 def _batch_jit(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
                adjoint, running_cost, robot_axis, controller_axis):
-    def one(r, m, c):
-        return _simulate(r, m, c, t_final, ts, solver, rtol, atol, dt, max_steps, adjoint,
-                         running_cost)
+    def index(tree, axis, i):
+        if axis is None:
+            return tree
+        return jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, tree)
 
-    return eqx.filter_vmap(one, in_axes=(robot_axis, 0, controller_axis))(
-        robot, maneuvers, controller
+    def gains(i):
+        c = index(controller, controller_axis, i)
+        return c.prepare(index(robot, robot_axis, i), index(maneuvers, 0, i))
+
+    # The controller's gains (the LQR: LAPACK solves) one sample at a time, then the
+    # vmapped simulation, which has no LAPACK call: vmapped (batched) LAPACK calls can
+    # deadlock jaxlib on a small CPU (see jaxflex/_linalg.py).
+    prepared = jax.lax.map(gains, jnp.arange(jax.tree.leaves(maneuvers)[0].shape[0]))
+
+    def one(r, m, c, g):
+        return _simulate(r, m, Prepared(c, g), t_final, ts, solver, rtol, atol, dt,
+                         max_steps, adjoint, running_cost)
+
+    return eqx.filter_vmap(one, in_axes=(robot_axis, 0, controller_axis, 0))(
+        robot, maneuvers, controller, prepared
     )

@@ -92,7 +92,11 @@ class LossWeights(eqx.Module):
         tracking: weight of ``∫ |y - y_r|² dt``, 1/(m² s) (rad for angles). Default 1.
         elastic: weight of ``∫ ½ qᵀ K1 q dt``, 1/(J s). Default 1.
         effort: weight of ``∫ |u|² dt``, 1/(N² s). Default 1e-3.
-        limit: weight of the actuator-limit penalty, 1/(N² s). Default 100.
+        limit: weight of the actuator-limit penalty, 1/(N² s). Default 100. The
+            penalty integrates the excess over time, so an input jump that lasts
+            about a millisecond (the stabilizer's kick at ``t_s``) weighs little:
+            holding such peaks to the limits takes a weight near 1e5
+            (benchmarks/RESULTS.md, the tuning section).
         terminal: weight of ``|x(t_f) - x*|²`` (positions and velocities), 1/m².
             Default 1.
         u_limit: actuator limits ``L_k`` on ``|u_k|``, N or N m, shape (m,) or scalar;

@@ -187,7 +187,14 @@ def batch_loss(params_and_weights, batch: Batch, robot: jf.Robot, maneuver: jf.M
         r, m = perturb(robot, maneuver, sample)
         return closed_loop_loss(params, r, m, weights, params.stabilizer, options)
 
-    losses, terms = jax.vmap(one)(batch)
+    if jax.tree.leaves(batch)[0].shape[0] == 1:
+        # One sample (the nominal maneuver): no vmap. A vmapped adaptive solve carries
+        # a batch axis through every while-loop iteration (masking, selects), which
+        # measured about 2.5x the cost of the unbatched solve in the reverse pass.
+        losses, terms = jax.tree.map(lambda x: x[None],
+                                     one(jax.tree.map(lambda x: x[0], batch)))
+    else:
+        losses, terms = jax.vmap(one)(batch)
     aux = {"losses": losses, "peak_u": terms["peak_u"], "status": terms["status"]}
     return jnp.mean(losses), aux
 
