@@ -88,10 +88,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--limits", choices=("paper", "none"), default="paper",
                         help="actuator limits of the soft penalty: the paper design's peak "
                         "|u_k| on this maneuver, or none")
-    parser.add_argument("--limit-weight", type=float, default=None, metavar="W",
-                        help="weight of the actuator-limit penalty, 1/(N^2 s) (default: "
-                        "tuning.LossWeights', 100; the switch's input jump lasts ~1 ms, so "
-                        "holding the peaks to the limits takes ~1e5)")
+    parser.add_argument("--limit-weight", type=float, default=100.0, metavar="W",
+                        help="weight of the actuator-limit penalty, 1/(N^2 s), as in "
+                        "tuning.LossWeights; the switch's input jump lasts ~1 ms, so "
+                        "holding the peaks to the limits takes ~1e5")
     parser.add_argument("--loss-from", type=float, default=0.0, metavar="S",
                         help="the loss integrates from this time, s (e.g. 5 = the end of the "
                         "reference, to score the stabilization alone)")
@@ -123,7 +123,7 @@ def _check_args(args) -> Path:
         raise UsageError(f"--loss-from {args.loss_from}: expected 0 <= S < --t-final")
     if args.n_save < 2:
         raise UsageError(f"--n-save {args.n_save}: expected >= 2")
-    if args.limit_weight is not None and not (0 < args.limit_weight < float("inf")):
+    if not 0 < args.limit_weight < float("inf"):
         raise UsageError(f"--limit-weight {args.limit_weight}: expected a finite weight > 0")
     out = Path(args.out)
     try:
@@ -182,8 +182,7 @@ def run(args) -> int:
                                               n_save=_PLOT_N_SAVE, rtol=args.rtol,
                                               atol=args.rtol / 100)
     weights = tuning.LossWeights(t_from=args.loss_from)
-    if args.limit_weight is not None:
-        weights = weights.replace(limit=args.limit_weight)
+    weights = weights.replace(limit=args.limit_weight)
     if args.limits == "paper":
         weights = weights.with_limits(peaks_before)
     tuner = tuning.Tuner(robot, maneuver, config, weights=weights)
