@@ -444,10 +444,10 @@ def _where(pred, a, b):
 def _make_prepare_fn(static):
     """The jitted per-chunk draw: indices (B,) -> samples and their controller gains.
 
-    It runs on ONE device, apart from the simulation: the gains come from the LQR
-    (Riccati solves, batched LAPACK under ``vmap``), and jaxlib's batched LAPACK on
-    several CPU devices at once can deadlock (see jaxflex/_linalg.py). The simulation
-    program that follows has no LAPACK call and is the one spread over the devices.
+    It runs on ONE device, apart from the simulation, and one sample at a time: the
+    gains come from the LQR (Riccati solves, LAPACK), and jaxlib's batched LAPACK
+    can deadlock on the CPU (see jaxflex/_linalg.py). The simulation program that
+    follows has no LAPACK call and is the one spread over the devices.
     """
 
     def one(index, seed, params):
