@@ -258,7 +258,10 @@ class TuneConfig:
         t_switch: initial switching time, s (the paper: 5 s).
         t_bounds: the interval ``(t_lo, t_hi)`` of the switching time, s; default
             ``(0.05, 0.95) * t_final``.
-        batch_size: samples per step (1 = the nominal maneuver only).
+        batch_size: samples per step (1 = the nominal maneuver only). A batch > 1 is
+            ``jax.vmap``-ed, the LQR included. Known limit: jaxlib 0.10's batched
+            LAPACK can deadlock on a small CPU. It was seen with 1024 vmapped LQRs
+            on 2 cores (jaxflex/_linalg.py); the tests run batches of 2.
         uncertainty: how samples 1..B-1 are perturbed (:class:`Uncertainty`).
         seed: seed of the batch sampling.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
