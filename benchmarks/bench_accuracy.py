@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+import bench_throughput  # noqa: E402
 from bench_throughput import (  # noqa: E402
     SOLVERS,
     Timer,
@@ -54,15 +54,10 @@ def main(argv=None):
     ap.add_argument("--no-scipy", dest="scipy", action="store_false",
                     help="skip the SciPy solutions (independent check and baseline)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
-    ap.add_argument("--cache", action="store_true",
-                    help="allow jaxflex's persistent compilation cache (default: off, so "
-                         "that compile times are real compiles, not cache loads)")
+    bench_throughput.add_cache_option(ap)
     args = ap.parse_args(argv)
-    if not args.cache:
-        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
+    bench_throughput.apply_cache_option(args)
     args.solvers = [s for s in args.solvers.split(",") if s]
-    import bench_throughput
-
     bench_throughput.SOLVERS.update(SOLVERS)
     import jaxflex  # noqa: F401
 

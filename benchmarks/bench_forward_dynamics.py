@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -35,6 +34,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+import bench_throughput  # noqa: E402
 from bench_throughput import Timer, machine_info  # noqa: E402
 
 
@@ -391,12 +391,9 @@ def main(argv=None):
     ap.add_argument("--stabilizers", default="composite",
                     help="stabilizers whose simulate compile time section 3 measures")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
-    ap.add_argument("--cache", action="store_true",
-                    help="allow jaxflex's persistent compilation cache (default: off, so "
-                         "that compile times are real compiles, not cache loads)")
+    bench_throughput.add_cache_option(ap)
     args = ap.parse_args(argv)
-    if not args.cache:
-        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
+    bench_throughput.apply_cache_option(args)
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
     args.stabilizers = [s for s in args.stabilizers.split(",") if s]
     import jaxflex  # noqa: F401

@@ -27,45 +27,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-
-def machine_info() -> dict:
-    import jax
-
-    model = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        up = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        up = str(os.getloadavg())
-    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "nproc": os.cpu_count(), "cpu": model,
-            "uptime": up, "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
-
-
-class Timer:
-    def __enter__(self):
-        self.w0, self.c0 = time.perf_counter(), time.process_time()
-        return self
-
-    def __exit__(self, *exc):
-        self.wall = time.perf_counter() - self.w0
-        self.cpu = time.process_time() - self.c0
+from bench_throughput import Timer, machine_info  # noqa: E402
 
 
 def problem(kind: str, t_final: float):

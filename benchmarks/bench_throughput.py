@@ -67,6 +67,20 @@ def machine_info() -> dict:
     }
 
 
+def add_cache_option(ap: argparse.ArgumentParser) -> None:
+    """``--cache``: by default the persistent compilation cache is off, so that the
+    reported compile times are real compiles (call :func:`apply_cache_option`)."""
+    ap.add_argument("--cache", action="store_true",
+                    help="allow jaxflex's persistent compilation cache (default: off, so "
+                         "that compile times are real compiles, not cache loads)")
+
+
+def apply_cache_option(args) -> None:
+    """Switch jaxflex's compilation cache off unless ``--cache``; before jaxflex is imported."""
+    if not args.cache:
+        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
+
+
 def finish(out: dict, path: str | None, indent: int = 2) -> int:
     """Stamp the end-of-run load on ``out``, write it to ``path`` (if given) as JSON."""
     out["machine_end"] = machine_info()["uptime"]
@@ -362,12 +376,9 @@ def main(argv=None):
                     help="run every setting twice in this process: the lead's code, then "
                          "the prototype")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
-    ap.add_argument("--cache", action="store_true",
-                    help="allow jaxflex's persistent compilation cache (default: off, so "
-                         "that compile times are real compiles, not cache loads)")
+    add_cache_option(ap)
     args = ap.parse_args(argv)
-    if not args.cache:
-        os.environ["JAXFLEX_COMPILATION_CACHE"] = "0"
+    apply_cache_option(args)
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
     args.solvers = [s for s in args.solvers.split(",") if s]
     args.modes = [s for s in args.modes.split(",") if s]

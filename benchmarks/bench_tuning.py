@@ -42,7 +42,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from bench_gradients import Timer, machine_info  # noqa: E402
+from bench_throughput import Timer, machine_info  # noqa: E402
 
 
 def append_results(path: Path, title: str, lines: list[str]) -> None:
