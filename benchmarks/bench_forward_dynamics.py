@@ -6,12 +6,13 @@ Sections (each prints JSON lines):
    formulation of ``tests/_reference.py`` (imported by path), per state: one call from
    Python (includes dispatch), inside a ``fori_loop`` (the cost an ODE solver sees),
    and ``vmap``-ed over 1024 states.
-2. The closed-loop right-hand side's pieces vs batch size B (in-loop cost per state):
-   mass matrix and bias, LAPACK Cholesky solve (``cho_factor``/``cho_solve``), LU
-   solve of the p x p decoupling matrix, the whole closed-loop right-hand side; and
-   PROTOTYPES of replacements for the lead's files (not used by jaxflex): an unrolled
-   pure-``jnp`` Cholesky solve, an unrolled Gauss elimination for D, and the
-   closed-loop right-hand side built from them.
+2. The closed-loop right-hand side's pieces vs batch size B (in-loop cost per state,
+   and the number of XLA kernels of each compiled loop body): the mass matrix and
+   bias, the plant (``solve_plant``: M, f0, E and M's factorization, with one solve),
+   and the whole right-hand side of the composite design in its inverse phase and
+   its LQR phase (the phase traced, as in ``jf.simulate``). Only functions that every
+   version of jaxflex has are used, so ``PYTHONPATH=<older checkout>`` measures the
+   same pieces of older code for a same-machine comparison.
 3. Compile time of ``jf.simulate`` for the paper robot (composite, switched), split
    into trace+lower and XLA compile.
 
@@ -106,114 +107,6 @@ def in_loop(step, z, zd, u, iters=200):
     return best.wall / iters, best.cpu / iters, tc.wall
 
 
-# ------------------------------------------------------------------ prototypes
-def chol_solve_unrolled(M, b):
-    """Cholesky solve of SPD ``M x = b`` unrolled over columns (pure jnp, batch-friendly).
-
-    Every operation is elementwise or a tiny dot over the static size n, so under
-    ``vmap`` the batch is the vectorized (SIMD) dimension instead of a loop of
-    LAPACK calls.
-    """
-    import jax.numpy as jnp
-
-    n = M.shape[-1]
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        s = M[j, j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        d = jnp.sqrt(s)
-        L[j][j] = d
-        inv = 1.0 / d
-        for i in range(j + 1, n):
-            s = M[i, j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            L[i][j] = s * inv
-    # forward substitution L y = b, back substitution L^T x = y (b: (n,) or (n, k))
-    y = [None] * n
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s = s - L[i][k] * y[k]
-        y[i] = s / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - L[k][i] * x[k]
-        x[i] = s / L[i][i]
-    return jnp.stack(x)
-
-
-def gauss_solve_unrolled(A, b):
-    """``A x = b`` by unrolled Gauss elimination with partial pivoting (small A, pure jnp)."""
-    import jax.numpy as jnp
-
-    n = A.shape[-1]
-    Ab = jnp.concatenate([A, b.reshape(n, -1)], axis=1)
-    for j in range(n):
-        piv = j + jnp.argmax(jnp.abs(Ab[j:, j]))
-        rows = jnp.arange(n)
-        swap = jnp.where(rows == j, piv, jnp.where(rows == piv, j, rows))
-        Ab = Ab[swap]
-        pivot_row = Ab[j] / Ab[j, j]
-        factors = jnp.where(rows == j, 0.0, Ab[:, j])
-        Ab = Ab - factors[:, None] * pivot_row[None, :]
-        Ab = jnp.where((rows == j)[:, None], pivot_row[None, :], Ab)
-    x = Ab[:, n:]
-    return x.reshape(b.shape)
-
-
-def closed_loop_rhs(robot, maneuver, controller, prepared, *, spd_solve=None,
-                    small_solve=None):
-    """The lead's closed-loop right-hand side, with optional replacements of the solves.
-
-    With ``spd_solve=None, small_solve=None`` it calls ``jaxflex._controllers.closed_loop``
-    unchanged; otherwise it re-assembles the same computation (``solve_plant`` +
-    inverse control + the composite LQR switch) with the given solvers.
-    """
-    import jax.numpy as jnp
-
-    from jaxflex._controllers import Plant, closed_loop
-    from jaxflex._maneuver import reference
-    from jaxflex._mechanics import (
-        _damping_diag,
-        _input_matrix,
-        _mass_and_bias,
-        _stiffness_diag,
-    )
-
-    if spd_solve is None and small_solve is None:
-        def rhs(phase, t, z, zd, xs):
-            return closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared)
-        return rhs
-
-    def rhs(phase, t, z, zd, xs):
-        p = robot.p
-        M, h = _mass_and_bias(robot, z, zd)
-        elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
-        f0 = -h - jnp.concatenate([jnp.zeros(p), elastic])
-        E = _input_matrix(robot, z)
-        S = spd_solve(M, jnp.concatenate([f0[:, None], E], axis=1))
-        plant = Plant(S0=S[:, 0], SE=S[:, 1:], E=E)
-        # inverse control (u_f = 0 for the composite design), as jaxflex.inverse_control
-        a = plant.S0[:p]
-        D = plant.SE[:p, :p]
-        y_r, yd_r, ydd_r = reference(maneuver, t)
-        e, ed = z[:p] - y_r, zd[:p] - yd_r
-        lam = controller.lambda_e
-        v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
-        u_r = small_solve(D, v - a)
-        u_inv = jnp.concatenate([u_r, jnp.zeros(robot.n_actuators)])
-        x_err = jnp.concatenate([z - maneuver.target_state(robot), zd])
-        u_lqr = -prepared["F"] @ x_err
-        u = jnp.where(phase > 0.5, u_lqr, u_inv)
-        return plant.acceleration(u), u
-
-    return rhs
-
-
 def section1(args, out):
     import jax
     import jax.numpy as jnp
@@ -273,88 +166,64 @@ def section2(args, out):
     import jax.numpy as jnp
 
     import jaxflex as jf
-    from jaxflex._mechanics import _mass_and_bias, _spd_solve
+    from jaxflex._controllers import closed_loop, solve_plant
+    from jaxflex._mechanics import _mass_and_bias
 
     robot = jf.Robot.paper()
     maneuver = jf.Maneuver.paper()
     ctrl = jf.paper_controller(robot, "composite")
     prepared = eqx.filter_jit(lambda c, r, m: c.prepare(r, m))(ctrl, robot, maneuver)
-    rhs_lead = closed_loop_rhs(robot, maneuver, ctrl, prepared)
-    rhs_proto = closed_loop_rhs(robot, maneuver, ctrl, prepared,
-                                spd_solve=chol_solve_unrolled, small_solve=gauss_solve_unrolled)
-    rhs_chol_only = closed_loop_rhs(robot, maneuver, ctrl, prepared,
-                                    spd_solve=chol_solve_unrolled,
-                                    small_solve=jnp.linalg.solve)
-    n, p, m = robot.n, robot.p, robot.m
-    rng = np.random.default_rng(1)
+    p, m = robot.p, robot.m
 
-    def spd(B):
-        z, zd, _ = _states(robot, B)
-        Ms = np.stack([np.asarray(jf.mass_matrix(robot, zi)) for zi in z[: min(B, 8)]])
-        return np.resize(Ms, (B, n, n))
+    def mass_and_bias(z, zd, phase):  # every entry of M and h is used
+        M, h = _mass_and_bias(robot, z, zd)
+        return jnp.sum(M, axis=0) + h
 
-    pieces = {
-        # each: f(z, zd, u) -> array shaped like z (so in_loop can nudge z)
-        "mass_and_bias": lambda z, zd, u: _mass_and_bias(robot, z, zd)[1],
-        "closed_loop_rhs_lead": lambda z, zd, u: rhs_lead(1.0 * (u[0] > 9), 1.0, z, zd,
-                                                          u[:p])[0],
-        "closed_loop_rhs_proto": lambda z, zd, u: rhs_proto(1.0 * (u[0] > 9), 1.0, z, zd,
-                                                            u[:p])[0],
-        "closed_loop_rhs_proto_chol_only": lambda z, zd, u: rhs_chol_only(
-            1.0 * (u[0] > 9), 1.0, z, zd, u[:p])[0],
+    def plant_solve(z, zd, phase):
+        plant = solve_plant(robot, z, zd)
+        return plant.acceleration(jnp.ones(m))
+
+    def rhs(z, zd, phase):
+        return closed_loop(ctrl, phase, 1.0, z, zd, jnp.zeros(p), robot, maneuver, prepared)[0]
+
+    pieces = {  # each: f(z, zd, phase) -> array; phase is traced
+        "mass_and_bias": (mass_and_bias, 0.0),
+        "plant_and_one_solve": (plant_solve, 0.0),
+        "rhs_inverse_phase": (rhs, 0.0),
+        "rhs_lqr_phase": (rhs, 1.0),
     }
     for B in args.sizes:
-        z, zd, u = _states(robot, B)
-        Ms = spd(B)
-        rhsb = rng.normal(size=(B, n, 1 + m))
-        Ds = rng.normal(size=(B, p, p)) + 3 * np.eye(p)
-        vs = rng.normal(size=(B, p))
+        z, zd, _ = _states(robot, B)
         rec = {"section": 2, "batch": B}
+        iters = max(20, 4000 // B)
+        for name, (fn, phase) in pieces.items():
+            def one(x, xd, ph, fn=fn):
+                return x + 1e-12 * jnp.sum(fn(x, xd, ph))
 
-        def loop(fn, *xs, iters=max(10, 2000 // B)):
-            # in-loop per-state cost of fn(x, *rest) on the batch (vmapped when B > 1);
-            # the first argument is nudged by the result so nothing is hoisted
-            def one(x, *rest):
-                return x + 1e-12 * jnp.sum(fn(x, *rest))
+            f = jax.vmap(one, in_axes=(0, 0, None)) if B > 1 else one
+            x0, xd0 = (z, zd) if B > 1 else (z[0], zd[0])
 
-            f = jax.vmap(one) if B > 1 else one
-            xs = [x if B > 1 else x[0] for x in xs]
+            def loop(x, xd, ph, f=f):
+                return jax.lax.fori_loop(0, iters, lambda _, c: f(c, xd, ph), x)
 
-            def body(_, carry):
-                return f(carry, *xs[1:])
-
-            g = jax.jit(lambda x0: jax.lax.fori_loop(0, iters, body, x0)).lower(xs[0]).compile()
-            jax.block_until_ready(g(xs[0]))
-            best = min((_timed(g, xs[0]) for _ in range(3)), key=lambda t: t[0])
-            return 1e6 * best[0] / iters / B, 1e6 * best[1] / iters / B
-
-        timings = {
-            "cho_solve_lapack": (_spd_solve, Ms, rhsb),
-            "cho_solve_unrolled": (chol_solve_unrolled, Ms, rhsb),
-            "lu_solve_lapack": (jnp.linalg.solve, Ds, vs),
-            "gauss_unrolled": (gauss_solve_unrolled, Ds, vs),
-        }
-        timings.update({name: (fn, z, zd, u) for name, fn in pieces.items()})
-        for name, (fn, *xs) in timings.items():
-            w, c = loop(fn, *xs)
-            rec[f"{name}_us"], rec[f"{name}_cpu_us"] = w, c
+            g = jax.jit(loop).lower(x0, xd0, jnp.asarray(phase)).compile()
+            hlo = g.as_text()
+            args_ = (x0, xd0, jnp.asarray(phase))
+            jax.block_until_ready(g(*args_))
+            best = min((_timed(g, *args_) for _ in range(5)), key=lambda t: t[0])
+            rec[f"{name}_us"] = 1e6 * best[0] / iters / B
+            rec[f"{name}_cpu_us"] = 1e6 * best[1] / iters / B
+            rec[f"{name}_kernels"] = {"fusions": hlo.count(" fusion("), "dots": hlo.count(" dot("),
+                                      "custom_calls": hlo.count("custom-call(")}
         out.append(rec)
         print(json.dumps(rec), flush=True)
-    # agreement of the prototype right-hand side with the lead's
-    z, zd, u = _states(robot, 64)
-    a = jax.jit(jax.vmap(pieces["closed_loop_rhs_lead"]))(z, zd, u)
-    b = jax.jit(jax.vmap(pieces["closed_loop_rhs_proto"]))(z, zd, u)
-    rec = {"section": 2, "proto_vs_lead_max_rel_diff":
-           float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a)))}
-    out.append(rec)
-    print(json.dumps(rec), flush=True)
 
 
-def _timed(g, x):
+def _timed(g, *x):
     import jax
 
     t0, c0 = time.perf_counter(), time.process_time()
-    jax.block_until_ready(g(x))
+    jax.block_until_ready(g(*x))
     return time.perf_counter() - t0, time.process_time() - c0
 
 

@@ -143,49 +143,6 @@ class _patched_pid:
         diffrax.PIDController = self.original
 
 
-def install_prototype():
-    """PROTOTYPE of a change to the lead's ``jaxflex/_controllers.py`` (for measurement only).
-
-    Monkeypatches, in this process only, the two small linear solves of the closed-loop
-    right-hand side with the unrolled pure-``jnp`` versions of
-    ``bench_forward_dynamics.py``: the Cholesky solve ``M^-1 [f0, E]`` of
-    ``solve_plant`` (``_controllers._spd_solve``) and the LU solve ``D^-1 (v - a)`` of
-    ``inverse_control``. Everything else is the lead's code, unchanged.
-    """
-    import jax.numpy as jnp
-    from bench_forward_dynamics import chol_solve_unrolled, gauss_solve_unrolled
-
-    import jaxflex._controllers as ctl
-    from jaxflex._maneuver import reference
-
-    def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant):
-        p = robot.p
-        a = plant.S0[:p] + plant.SE[:p, p:] @ u_f
-        D = plant.SE[:p, :p]
-        y_r, yd_r, ydd_r = reference(maneuver, t)
-        e, ed = z[:p] - y_r, zd[:p] - yd_r
-        lam = lambda_e
-        v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
-        return jnp.concatenate([gauss_solve_unrolled(D, v - a), u_f])
-
-    _ORIGINAL.setdefault("spd_solve", ctl._spd_solve)
-    _ORIGINAL.setdefault("inverse_control", ctl.inverse_control)
-    ctl._spd_solve = chol_solve_unrolled
-    ctl.inverse_control = inverse_control
-
-
-_ORIGINAL: dict = {}
-
-
-def uninstall_prototype():
-    """Undo :func:`install_prototype` (the lead's code again)."""
-    import jaxflex._controllers as ctl
-
-    if _ORIGINAL:
-        ctl._spd_solve = _ORIGINAL["spd_solve"]
-        ctl.inverse_control = _ORIGINAL["inverse_control"]
-
-
 def paper_problem(stabilizer="composite"):
     import jaxflex as jf
 
@@ -279,23 +236,15 @@ def bench(args) -> dict:
         print(f"scipy baseline: wall {base['wall_time']:.3f} s  cpu {base['cpu_time']:.3f} s  "
               f"nfev {base['nfev']}", flush=True)
 
-    variants = ["lead", "prototype"] if args.compare_prototype else [
-        "prototype" if args.prototype else "lead"]
     for solver in args.solvers:
         for size in args.sizes:
-            for mode, variant in [(m, v) for m in (args.modes if size > 1 else ["vmap"])
-                                  for v in variants]:
-                if variant == "prototype":
-                    install_prototype()
-                else:
-                    uninstall_prototype()
-                jax.clear_caches()  # no stale traces of the other variant
+            for mode in args.modes if size > 1 else ["vmap"]:
                 run, info = build_batched(robot, maneuver, controller, solver, size, mode=mode)
                 reps = args.repeats if size <= 16 else args.big_repeats
                 t, traj = time_run(run, reps)
                 steps = np.asarray(traj.num_steps)
                 status = np.asarray(traj.status)
-                rec = dict(solver=solver, batch=size, mode=mode, variant=variant, **info,
+                rec = dict(solver=solver, batch=size, mode=mode, **info,
                            rejected_max=int(np.asarray(traj.num_rejected).max()),
                            run_wall=t.wall,
                            run_cpu=t.cpu, maneuvers_per_s_wall=size / t.wall,
@@ -369,12 +318,6 @@ def main(argv=None):
                     help="monte_carlo chunk (default: the whole batch in one chunk); the "
                          "chunk is spread over every device JAX sees, e.g. with "
                          "XLA_FLAGS=--xla_force_host_platform_device_count=2")
-    ap.add_argument("--prototype", action="store_true",
-                    help="monkeypatch the lead's solves with the unrolled prototypes "
-                         "(see install_prototype)")
-    ap.add_argument("--compare-prototype", action="store_true",
-                    help="run every setting twice in this process: the lead's code, then "
-                         "the prototype")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     add_cache_option(ap)
     args = ap.parse_args(argv)
@@ -385,7 +328,6 @@ def main(argv=None):
     import jaxflex  # noqa: F401  (float64)
 
     out = bench(args)
-    out["prototype"] = bool(args.prototype)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0

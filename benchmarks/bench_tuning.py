@@ -59,6 +59,9 @@ def main(argv=None) -> int:
     ap.add_argument("--t-final", type=float, default=20.0, help="horizon, s")
     ap.add_argument("--steps", type=int, default=100, help="Adam steps")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam step size (log-gain units)")
+    ap.add_argument("--switch-lr-scale", type=float, default=None,
+                    help="factor on Adam's steps of the switching-time logit "
+                         "(default: TuneConfig's, 0.1)")
     ap.add_argument("--rs-sigma", type=float, default=0.3, help="random search initial step")
     ap.add_argument("--n-save", type=int, default=101, help="save points per simulation")
     ap.add_argument("--peak-n-save", type=int, default=20001,
@@ -94,7 +97,9 @@ def main(argv=None) -> int:
         args.t_from = t_bounds[0]
     config = tn.TuneConfig(stabilizer="composite", options=options, t_switch=5.0, batch_size=1,
                            t_bounds=t_bounds,
-                           seed=args.seed, learning_rate=args.lr, checkpoint_every=10**9)
+                           seed=args.seed, learning_rate=args.lr, checkpoint_every=10**9,
+                           **({} if args.switch_lr_scale is None
+                              else {"switch_lr_scale": args.switch_lr_scale}))
     paper = jf.paper_controller(robot, "composite", 5.0)
 
     with Timer() as t_ref:

@@ -26,6 +26,38 @@ if "numpy" not in _sys.modules:
     # matrices here (n <= 40) only add synchronization cost.
     _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+
+def _prefer_sequential_cpu_schedule():
+    """Ask XLA:CPU for its plain (not concurrency-optimized) schedule, unless told otherwise.
+
+    The closed loop's right-hand side is some hundred tiny kernels per evaluation.
+    XLA:CPU's default "concurrency optimized" scheduler orders them to run side by
+    side, which for kernels this small costs more in synchronization than it gains:
+    with ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` one maneuver runs
+    about 1.5-2x faster (benchmarks/RESULTS.md). XLA reads ``XLA_FLAGS`` when its CPU
+    backend starts, so this only takes effect if jaxflex is imported before JAX
+    computes anything. A user's own setting of the flag wins, and
+    ``JAXFLEX_XLA_FLAGS=0`` leaves ``XLA_FLAGS`` alone. jaxlib builds older than 0.5
+    may not know the flag (XLA aborts on unknown flags), so it is not set there.
+    """
+    if _os.environ.get("JAXFLEX_XLA_FLAGS", "1") == "0":
+        return
+    flags = _os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_enable_concurrency_optimized_scheduler" in flags:
+        return
+    try:
+        major, minor = (int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return
+    if (major, minor) < (0, 5):
+        return
+    _os.environ["XLA_FLAGS"] = (
+        flags + " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    ).strip()
+
+
+_prefer_sequential_cpu_schedule()
+
 import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)

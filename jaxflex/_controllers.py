@@ -7,14 +7,20 @@ calls :meth:`AbstractController.prepare` once (the LQR gains are solved there, i
 JAX, so gradients flow from the closed loop into ``Q`` and ``R``), then
 :meth:`AbstractController.control` at every right-hand-side evaluation.
 
-The right-hand side solves the plant once, ``S = M^-1 [f0, E]`` (one Cholesky,
-``1 + m`` right-hand sides), and every law reads what it needs from it: the
-inverse controller's ``a = C0 (S_0 + S_E2 u_f)`` and ``D = C0 S_E1``, and the
-closed-loop acceleration ``zdd = S_0 + S_E u`` for any ``u``: no second solve.
+The right-hand side factors the mass matrix once per evaluation (``Plant``: the
+Cholesky factor ``L`` of ``M``, the unforced force ``f0`` and ``E``), and each law
+solves only the columns it needs. The inverse controller solves
+``M^-1 [f0 + E2 u_f, E1]`` (``1 + p`` columns) for ``a`` and ``D``, and its
+closed-loop acceleration ``zdd = S_a + S_E1 u_r`` comes out of the same solve; a
+state feedback such as the composite LQR solves one column,
+``zdd = M^-1 (f0 + E u)``.
 
 The phase (0 before the switch, 1 after) is a traced 0/1 flag, not a Python
 branch: the right-hand side is traced and compiled once for both phases, which
-halves the compile time of a switched run.
+halves the compile time of a switched run. Where the two phases run different laws
+(the composite stabilizer) the flag selects one with ``lax.cond``: only the active
+law is evaluated (the phase is the same for every sample of a batch, so the cond
+stays a branch under ``vmap``).
 """
 
 from __future__ import annotations
@@ -23,19 +29,19 @@ import abc
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._checks import _show, check_finite, check_shape, is_concrete
 from ._custom_types import Array, Float, PyTree
-from ._linalg import gauss_solve
+from ._linalg import cholesky_factor, cholesky_substitute, gauss_solve, matvec
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver, reference
 from ._mechanics import (
     _damping_diag,
     _input_matrix,
     _mass_and_bias,
-    _spd_solve,
     _stiffness_diag,
 )
 from ._robot import Robot
@@ -61,26 +67,43 @@ def _f64(x):
 
 
 class Plant(eqx.Module):
-    """The plant solved at one state: ``S0 = M^-1 f0`` and ``SE = M^-1 E`` (internal)."""
+    """The plant at one state, factored once: ``M = L Lᵀ``, ``f0``, ``E``.
 
-    S0: Float[Array, " n"]
-    SE: Float[Array, "n m"]
+    ``f0 = -h - K q - C qd`` is the unforced generalized force, so the dynamics are
+    ``M zdd = f0 + E u``. Solves reuse the factor (``2 n²`` flops per column, no
+    refactorization); a law pays only for the columns it asks for.
+    """
+
+    L: Float[Array, "n n"]
+    f0: Float[Array, " n"]
     E: Float[Array, "n m"]
+
+    def solve(self, b):
+        """``M^-1 b`` for ``b`` (n,) or (n, k)."""
+        return cholesky_substitute(self.L, b)
 
     def acceleration(self, u):
         """``zdd = M^-1 (f0 + E u)``."""
-        return self.S0 + self.SE @ u
+        return self.solve(self.f0 + matvec(self.E, u))
+
+    @property
+    def S0(self):
+        """``M^-1 f0``, (n,)."""
+        return self.solve(self.f0)
+
+    @property
+    def SE(self):
+        """``M^-1 E``, (n, m)."""
+        return self.solve(self.E)
 
 
 def solve_plant(robot: Robot, z, zd) -> Plant:
-    """``Plant`` at ``(z, zd)``, with ``f0 = -h - K q - C qd`` the unforced force."""
+    """``Plant`` at ``(z, zd)``: the mass matrix factored, ``f0`` and ``E``."""
     M, h = _mass_and_bias(robot, z, zd)
     p = robot.p
     elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
     f0 = -h - jnp.concatenate([jnp.zeros(p), elastic])
-    E = _input_matrix(robot, z)
-    S = _spd_solve(M, jnp.concatenate([f0[:, None], E], axis=1))
-    return Plant(S0=S[:, 0], SE=S[:, 1:], E=E)
+    return Plant(L=cholesky_factor(M), f0=f0, E=_input_matrix(robot, z))
 
 
 class AbstractController(eqx.Module):
@@ -108,6 +131,17 @@ class AbstractController(eqx.Module):
             plant: the plant solved at this state (:class:`Plant`).
         """
 
+    def control_and_acceleration(self, phase, t, z, zd, xs, robot: Robot,
+                                 maneuver: Maneuver, prepared, plant: Plant):
+        """``(u, zdd)``: the inputs and the closed-loop acceleration at one state.
+
+        The default solves ``M zdd = f0 + E u`` for the :meth:`control` inputs. A law
+        that already solved the plant for ``u`` (the inverse controller) overrides it
+        to return its own ``zdd`` and save the solve.
+        """
+        u = self.control(phase, t, z, zd, xs, robot, maneuver, prepared, plant)
+        return u, plant.acceleration(u)
+
     def switch_time(self):
         """``t_s`` in s, or ``None`` for a single-phase law."""
         return None
@@ -122,10 +156,11 @@ class AbstractController(eqx.Module):
 
 
 def closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared):
-    """``(zdd, u)`` of the closed loop at one state (one plant solve)."""
+    """``(zdd, u)`` of the closed loop at one state (one factorization of ``M``)."""
     plant = solve_plant(robot, z, zd)
-    u = controller.control(phase, t, z, zd, xs, robot, maneuver, prepared, plant)
-    return plant.acceleration(u), u
+    u, zdd = controller.control_and_acceleration(phase, t, z, zd, xs, robot, maneuver,
+                                                 prepared, plant)
+    return zdd, u
 
 
 class Prepared(AbstractController):
@@ -148,6 +183,10 @@ class Prepared(AbstractController):
 
     def control(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
         return self.inner.control(phase, t, z, zd, xs, robot, maneuver, prepared, plant)
+
+    def control_and_acceleration(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
+        return self.inner.control_and_acceleration(phase, t, z, zd, xs, robot, maneuver,
+                                                   prepared, plant)
 
     def switch_time(self):
         return self.inner.switch_time()
@@ -179,20 +218,23 @@ class OpenLoop(AbstractController):
 
 
 def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant: Plant):
-    """Inverse (feedback-linearizing) controller, MODEL.md eq. 4–6: ``u = (u_r, u_f)``.
+    """Inverse (feedback-linearizing) controller, MODEL.md eq. 4–6: ``(u, zdd)``.
 
-    ``u_r = D^-1 (v - a)`` with ``a = C0 M^-1 (f0 + E2 u_f)``, ``D = C0 M^-1 E1`` and
-    ``v = y_r'' - 3 lam e' - 3 lam² e - lam³ xs`` (triple pole at ``-lam_e``).
+    ``u = (u_r, u_f)`` with ``u_r = D^-1 (v - a)``, ``a = C0 M^-1 (f0 + E2 u_f)``,
+    ``D = C0 M^-1 E1`` and ``v = y_r'' - 3 lam e' - 3 lam² e - lam³ xs`` (triple pole
+    at ``-lam_e``). One solve of ``1 + p`` columns, ``[S_a, S_E1] = M^-1 [f0 + E2 u_f,
+    E1]``, gives ``a``, ``D`` and the closed-loop acceleration ``zdd = S_a + S_E1 u_r``.
     """
     p = robot.p
-    a = plant.S0[:p] + plant.SE[:p, p:] @ u_f
-    D = plant.SE[:p, :p]
+    S = plant.solve(jnp.concatenate([(plant.f0 + matvec(plant.E[:, p:], u_f))[:, None],
+                                     plant.E[:, :p]], axis=1))
+    a, D = S[:p, 0], S[:p, 1:]
     y_r, yd_r, ydd_r = reference(maneuver, t)
     e, ed = z[:p] - y_r, zd[:p] - yd_r
     lam = lambda_e
     v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
     u_r = gauss_solve(D, v - a)[0]  # elementwise, no LAPACK call (see _linalg)
-    return jnp.concatenate([u_r, u_f])
+    return jnp.concatenate([u_r, u_f]), S[:, 0] + matvec(S[:, 1:], u_r)
 
 
 def paper_composite_weights(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
@@ -334,22 +376,35 @@ class PaperController(AbstractController):
         return gains
 
     def control(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
+        # The acceleration is dead code here: XLA drops it.
+        return self.control_and_acceleration(phase, t, z, zd, xs, robot, maneuver, prepared,
+                                             plant)[0]
+
+    def control_and_acceleration(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
         p = robot.p
         kind = self.stabilizer
         if kind in ("composite", "composite_only"):
-            x_err = jnp.concatenate([z - maneuver.target_state(robot), zd])
-            u_lqr = -prepared["F"] @ x_err
+
+            def lqr_law():
+                x_err = jnp.concatenate([z - maneuver.target_state(robot), zd])
+                u = -matvec(prepared["F"], x_err)
+                return u, plant.acceleration(u)
+
             if kind == "composite_only":
-                return u_lqr
-            u_inv = inverse_control(robot, maneuver, self.lambda_e, t, z, zd, xs,
-                                    jnp.zeros(robot.n_actuators), plant)
-            return jnp.where(phase > 0.5, u_lqr, u_inv)
+                return lqr_law()
+
+            def inverse_law():
+                return inverse_control(robot, maneuver, self.lambda_e, t, z, zd, xs,
+                                       jnp.zeros(robot.n_actuators), plant)
+
+            # Only the active law runs (a where would evaluate both at every step).
+            return jax.lax.cond(phase > 0.5, lqr_law, inverse_law)
         if kind == "none":
             u_f = jnp.zeros(robot.n_actuators)
         elif kind == "decoupled":
-            u_f = phase * (-prepared["K_f"] @ jnp.concatenate([z[p:], zd[p:]]))
+            u_f = phase * (-matvec(prepared["K_f"], jnp.concatenate([z[p:], zd[p:]])))
         else:  # velocity feedback, u_f = -lambda E22^T q'
-            u_f = phase * (-self.velocity_gain * (plant.E[p:, p:].T @ zd[p:]))
+            u_f = phase * (-self.velocity_gain * matvec(plant.E[p:, p:].T, zd[p:]))
         return inverse_control(robot, maneuver, self.lambda_e, t, z, zd, xs, u_f, plant)
 
 

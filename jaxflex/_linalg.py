@@ -32,12 +32,21 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def cholesky_solve(M, b):
-    """Solve ``M x = b`` for a symmetric positive definite ``M`` (n, n); ``b`` (n,) or (n, k).
+def matvec(A, x):
+    """``A @ x`` for a small ``A`` (r, c) and ``x`` (c,), written elementwise.
 
-    Column-oriented Cholesky ``M = L Lᵀ`` unrolled over the static ``n``, then the two
-    triangular solves. A matrix that is not positive definite gives NaN (the square
-    root of a negative pivot), as LAPACK's ``potrf`` reports failure.
+    On the CPU a ``dot`` of these tiny shapes is a kernel of its own (a library call
+    with its dispatch cost); the product-and-sum form fuses with its neighbours.
+    """
+    return jnp.sum(A * x, axis=-1)
+
+
+def cholesky_factor(M):
+    """Lower Cholesky factor ``L`` of a symmetric positive definite ``M`` (n, n), ``M = L Lᵀ``.
+
+    Column-oriented, unrolled over the static ``n``. A matrix that is not positive
+    definite gives NaN (the square root of a negative pivot), as LAPACK's ``potrf``
+    reports failure.
     """
     n = M.shape[-1]
     rows = jnp.arange(n)
@@ -48,22 +57,41 @@ def cholesky_solve(M, b):
             s = s - cols[k] * cols[k][j]
         d = jnp.sqrt(s[j])
         cols.append(jnp.where(rows >= j, s / d, 0.0))
+    return jnp.stack(cols, axis=1)
+
+
+def cholesky_substitute(L, b):
+    """Solve ``L Lᵀ x = b`` given the factor ``L`` of :func:`cholesky_factor`; ``b`` (n,) or (n, k).
+
+    Forward then back substitution, unrolled: ``2 n² k`` flops, so one factor serves
+    several right-hand sides computed at different times.
+    """
+    n = L.shape[-1]
     vector = b.ndim == 1
     B = b[:, None] if vector else b
     y = []  # forward substitution, L y = b (rows of y)
     for i in range(n):
         s = B[i]
         for k in range(i):
-            s = s - cols[k][i] * y[k]
-        y.append(s / cols[i][i])
+            s = s - L[i, k] * y[k]
+        y.append(s / L[i, i])
     x = [None] * n  # back substitution, Lᵀ x = y
     for i in reversed(range(n)):
         s = y[i]
         for k in range(i + 1, n):
-            s = s - cols[i][k] * x[k]
-        x[i] = s / cols[i][i]
+            s = s - L[k, i] * x[k]
+        x[i] = s / L[i, i]
     X = jnp.stack(x)
     return X[:, 0] if vector else X
+
+
+def cholesky_solve(M, b):
+    """Solve ``M x = b`` for a symmetric positive definite ``M`` (n, n); ``b`` (n,) or (n, k).
+
+    :func:`cholesky_factor` then :func:`cholesky_substitute`; NaN if ``M`` is not
+    positive definite.
+    """
+    return cholesky_substitute(cholesky_factor(M), b)
 
 
 def gauss_solve(A, b):

@@ -31,7 +31,7 @@ import numpy as np
 
 from ._checks import check_state
 from ._custom_types import Array, Float
-from ._linalg import cholesky_solve
+from ._linalg import cholesky_solve, matvec
 from ._modes import cantilever_roots, modal_integrals
 from ._robot import Robot, validate_robot
 
@@ -80,6 +80,12 @@ def _onehot(n: int, i) -> np.ndarray:
     return v
 
 
+def _combine(coef, X):
+    """``sum_a coef[a] X[a]``, written elementwise: XLA fuses it with its neighbours,
+    where a ``dot`` of these tiny shapes would be a kernel of its own."""
+    return jnp.sum(coef.reshape((-1,) + (1,) * (X.ndim - 1)) * X, axis=0)
+
+
 def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
     # Built from broadcasts against constant one-hot patterns rather than scatters
     # (``.at[].set``): XLA compiles and runs the fused elementwise form much faster.
@@ -89,9 +95,10 @@ def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
     R0 = _rot(th0)
     d = robot.shoulder
     # Root of link 1: the shoulder s = r0 + Rot(th0) d.
-    P0 = z[:2] + R0 @ d
-    G0 = jnp.asarray(np.eye(2, n)) + (R0 @ jnp.stack([-d[1], d[0]]))[:, None] * _onehot(n, 2)
-    c0 = None if zd is None else -(zd[2] ** 2) * (R0 @ d)
+    R0d = matvec(R0, d)
+    P0 = z[:2] + R0d
+    G0 = jnp.asarray(np.eye(2, n)) + jnp.stack([-R0d[1], R0d[0]])[:, None] * _onehot(n, 2)
+    c0 = None if zd is None else -(zd[2] ** 2) * R0d
 
     Gs, cs, Ps, roots = [], [], [], []
     for i in range(N):
@@ -122,9 +129,9 @@ def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
         # Root of the next link = deflected tip POSITION of this one (xi = l).
         length = robot.link_length[i]
         coef = jnp.concatenate([jnp.ones(1), length[None], jnp.asarray(tips)])
-        G0 = jnp.tensordot(coef, G, axes=1)
-        P0 = coef @ P
-        c0 = None if c is None else coef @ c
+        G0 = _combine(coef, G)
+        P0 = _combine(coef, P)
+        c0 = None if c is None else _combine(coef, c)
     return _Kinematics(G=Gs, c=cs, P=Ps, roots_G=roots, tip_G=G0, tip_c=c0, tip_P=P0)
 
 
@@ -137,26 +144,39 @@ def _link_gram(robot: Robot, i: int):
 
 
 def _mass_and_bias(robot: Robot, z, zd=None):
+    """``(M, h)`` at one state; ``h = 0`` when ``zd`` is not given.
+
+    Hubs and payload are point masses at a link's root (basis function 1) and at the
+    last tip (the basis combination ``coef`` of ``_kinematics``), so they fold into
+    the links' Gram matrices, and all links and both outputs go through ONE
+    contraction ``sum_{l,a,b,k} W_lab G_laki [G_lbkj | c_lbk]`` (two dots), where the
+    per-link, per-body products of the first version took 20 kernels: 1.7x faster
+    for one state, 1.8x under ``vmap`` (benchmarks/RESULTS.md). A broadcast-and-sum
+    form of the same contraction is faster still for one state but 1.9x slower
+    under ``vmap``, and batches are what the library is for.
+    """
     kin = _kinematics(robot, z, zd)
-    n = robot.n
+    n, N, ne = robot.n, robot.n_links, robot.n_modes
+    nb = 2 + ne
+    G = jnp.stack(kin.G)  # (N, nb, 2, n)
+    W = jnp.stack([_link_gram(robot, i) for i in range(N)])  # (N, nb, nb)
+    root = np.zeros((nb, nb))
+    root[0, 0] = 1.0
+    last = np.zeros(N)
+    last[-1] = 1.0
+    tip = jnp.concatenate(
+        [jnp.ones(1), robot.link_length[-1][None], jnp.asarray(_tip_values(ne))]
+    )
+    W = (W + robot.hub_mass[:, None, None] * root
+         + (robot.payload_mass * last)[:, None, None] * (tip[:, None] * tip[None, :]))
+    right = G if zd is None else jnp.concatenate([G, jnp.stack(kin.c)[..., None]], axis=-1)
+    MH = jnp.einsum("lab,laki,lbkj->ij", W, G, right)  # (n, n [+ 1])
     platform = jnp.concatenate(
         [jnp.stack([robot.platform_mass, robot.platform_mass, robot.platform_inertia]),
          jnp.zeros(n - 3)]
     )
-    M = platform[:, None] * np.eye(n)
-    h = jnp.zeros(n)
-    for i in range(robot.n_links):
-        W = _link_gram(robot, i)
-        G = kin.G[i]
-        M = M + jnp.einsum("ab,aki,bkj->ij", W, G, G)
-        Gr = kin.roots_G[i]
-        M = M + robot.hub_mass[i] * Gr.T @ Gr
-        if zd is not None:
-            h = h + jnp.einsum("ab,aki,bk->i", W, G, kin.c[i])
-            h = h + robot.hub_mass[i] * Gr.T @ kin.c[i][0]
-    M = M + robot.payload_mass * kin.tip_G.T @ kin.tip_G
-    if zd is not None:
-        h = h + robot.payload_mass * kin.tip_G.T @ kin.tip_c
+    M = platform[:, None] * np.eye(n) + MH[:, :n]
+    h = jnp.zeros(n) if zd is None else MH[:, n]
     return M, h
 
 
@@ -243,7 +263,8 @@ def _input_matrix(robot: Robot, z) -> Array:
             station.append(robot.actuator_end[k] if kind == "end" else robot.actuator_start[k])
     lengths = robot.link_length[np.array([t[1] for t in terms])]
     slopes = _slopes(jnp.stack(station), lengths, robot.n_modes)  # (K, ne)
-    return E + jnp.einsum("rkj,kj,kc->rc", sel, slopes, onehot)
+    # sum_k,j sel[r,k,j] slopes[k,j] onehot[k,c], elementwise (see _combine)
+    return E + jnp.sum((sel * slopes)[..., None] * onehot[None, :, None, :], axis=(1, 2))
 
 
 def _slopes(xi, lengths, n_modes: int):
@@ -271,7 +292,7 @@ def _generalized_forces(robot: Robot, z, zd, u) -> Array:
     elastic = jnp.concatenate(
         [jnp.zeros(robot.p), _stiffness_diag(robot) * q + _damping_diag(robot) * qd]
     )
-    rhs = _input_matrix(robot, z) @ u - h - elastic
+    rhs = matvec(_input_matrix(robot, z), u) - h - elastic
     return M, rhs
 
 
