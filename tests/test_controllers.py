@@ -351,3 +351,33 @@ def test_closed_loop_eigenvalues_target_of_wrong_size_raises(robot):
     ctrl = jf.paper_controller(robot, "composite")
     with pytest.raises(ValueError, match="y_star"):
         jf.closed_loop_eigenvalues(robot, ctrl, np.zeros(4))
+
+
+@pytest.mark.parametrize("stabilizer", ["composite", "decoupled", "velocity"])
+def test_each_law_returns_the_plant_acceleration_of_its_inputs(robot, maneuver, stabilizer):
+    # A law returns (u, zdd) from its own solve (the inverse law reuses the columns it
+    # solved for u; the LQR law solves one column). Check zdd against the public
+    # forward dynamics M^-1 (E u - h - K q), which solves the plant its own way, and u
+    # against control(), in both phases at a generic state.
+    from jaxflex._controllers import solve_plant
+
+    ctrl = jf.paper_controller(robot, stabilizer)
+    prepared = eqx.filter_jit(lambda c: c.prepare(robot, maneuver))(ctrl)
+    rng = np.random.default_rng(3)
+    z = jnp.asarray(np.r_[np.asarray(maneuver.y0) + 0.1 * rng.standard_normal(robot.p),
+                          1e-2 * rng.standard_normal(robot.nq)])
+    zd = jnp.asarray(0.3 * rng.standard_normal(robot.n))
+    xs = jnp.asarray(1e-3 * rng.standard_normal(robot.p))
+
+    @jax.jit
+    def both(phase):
+        plant = solve_plant(robot, z, zd)
+        args = (phase, 6.0, z, zd, xs, robot, maneuver, prepared, plant)
+        return ctrl.control_and_acceleration(*args), ctrl.control(*args)
+
+    for phase in (0.0, 1.0):
+        (u, zdd), u_alone = both(phase)
+        np.testing.assert_allclose(u, u_alone, rtol=1e-12, atol=1e-12)
+        expected = jf.forward_dynamics(robot, z, zd, u)
+        np.testing.assert_allclose(zdd, expected, rtol=1e-9,
+                                   atol=1e-10 * float(jnp.abs(expected).max()))

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 import jaxflex  # noqa: F401  (float64)
-from jaxflex._linalg import cholesky_solve, gauss_solve
+from jaxflex._linalg import (
+    cholesky_factor,
+    cholesky_solve,
+    cholesky_substitute,
+    gauss_solve,
+    matvec,
+)
 
 RTOL = 1e-12  # relative to the condition-scaled size of the answer
 
@@ -74,3 +80,20 @@ def test_vmap_and_grad_agree_with_lapack():
     g_ours = jax.grad(lambda m: jnp.sum(cholesky_solve(m, b[0]) ** 2))(M[0])
     g_lapack = jax.grad(lambda m: jnp.sum(jnp.linalg.solve(m, b[0]) ** 2))(M[0])
     np.testing.assert_allclose(jnp.vdot(g_ours, S), jnp.vdot(g_lapack, S), rtol=1e-9)
+
+
+def test_cholesky_factor_and_substitute_reuse_one_factor():
+    rng = np.random.default_rng(7)
+    A = rng.standard_normal((6, 6))
+    M = A @ A.T + 6 * np.eye(6)
+    L = np.asarray(cholesky_factor(M))
+    np.testing.assert_allclose(L, np.linalg.cholesky(M), rtol=1e-12, atol=1e-12)
+    for b in (rng.standard_normal(6), rng.standard_normal((6, 3))):
+        np.testing.assert_allclose(cholesky_substitute(L, b), np.linalg.solve(M, b),
+                                   rtol=1e-10, atol=1e-12)
+
+
+def test_matvec_matches_numpy():
+    rng = np.random.default_rng(8)
+    A, x = rng.standard_normal((4, 7)), rng.standard_normal(7)
+    np.testing.assert_allclose(matvec(A, x), A @ x, rtol=1e-14, atol=1e-14)
