@@ -7,9 +7,9 @@ calls :meth:`AbstractController.prepare` once (the LQR gains are solved there, i
 JAX, so gradients flow from the closed loop into ``Q`` and ``R``), then
 :meth:`AbstractController.control` at every right-hand-side evaluation.
 
-The right-hand side factors the mass matrix once per evaluation (``Plant``: the
-Cholesky factor ``L`` of ``M``, the unforced force ``f0`` and ``E``), and each law
-solves only the columns it needs. The inverse controller solves
+The right-hand side assembles the plant once per evaluation (``Plant``: ``M``, the
+unforced force ``f0`` and ``E``), and each law makes ONE solve with ``M`` (one
+Cholesky factorization) of only the columns it needs. The inverse controller solves
 ``M^-1 [f0 + E2 u_f, E1]`` (``1 + p`` columns) for ``a`` and ``D``, and its
 closed-loop acceleration ``zdd = S_a + S_E1 u_r`` comes out of the same solve; a
 state feedback such as the composite LQR solves one column,
@@ -35,7 +35,7 @@ import numpy as np
 
 from ._checks import _show, check_finite, check_shape, is_concrete
 from ._custom_types import Array, Float, PyTree
-from ._linalg import cholesky_factor, cholesky_substitute, gauss_solve, matvec
+from ._linalg import lu_solve, matvec, spd_solve
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver, reference
 from ._mechanics import (
@@ -67,20 +67,20 @@ def _f64(x):
 
 
 class Plant(eqx.Module):
-    """The plant at one state, factored once: ``M = L Lᵀ``, ``f0``, ``E``.
+    """The plant at one state: ``M``, ``f0`` and ``E``.
 
     ``f0 = -h - K q - C qd`` is the unforced generalized force, so the dynamics are
-    ``M zdd = f0 + E u``. Solves reuse the factor (``2 n²`` flops per column, no
-    refactorization); a law pays only for the columns it asks for.
+    ``M zdd = f0 + E u``. A law should gather its right-hand sides into one
+    :meth:`solve` (one factorization of ``M``); it pays only for the columns it asks for.
     """
 
-    L: Float[Array, "n n"]
+    M: Float[Array, "n n"]
     f0: Float[Array, " n"]
     E: Float[Array, "n m"]
 
     def solve(self, b):
-        """``M^-1 b`` for ``b`` (n,) or (n, k)."""
-        return cholesky_substitute(self.L, b)
+        """``M^-1 b`` for ``b`` (n,) or (n, k) (elementwise Cholesky, :func:`spd_solve`)."""
+        return spd_solve(self.M, b)
 
     def acceleration(self, u):
         """``zdd = M^-1 (f0 + E u)``."""
@@ -98,12 +98,12 @@ class Plant(eqx.Module):
 
 
 def solve_plant(robot: Robot, z, zd) -> Plant:
-    """``Plant`` at ``(z, zd)``: the mass matrix factored, ``f0`` and ``E``."""
+    """``Plant`` at ``(z, zd)``: ``M``, ``f0`` and ``E``."""
     M, h = _mass_and_bias(robot, z, zd)
     p = robot.p
     elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
     f0 = -h - jnp.concatenate([jnp.zeros(p), elastic])
-    return Plant(L=cholesky_factor(M), f0=f0, E=_input_matrix(robot, z))
+    return Plant(M=M, f0=f0, E=_input_matrix(robot, z))
 
 
 class AbstractController(eqx.Module):
@@ -233,7 +233,7 @@ def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant: Plant):
     e, ed = z[:p] - y_r, zd[:p] - yd_r
     lam = lambda_e
     v = ydd_r - 3.0 * lam * ed - 3.0 * lam**2 * e - lam**3 * xs
-    u_r = gauss_solve(D, v - a)[0]  # elementwise, no LAPACK call (see _linalg)
+    u_r = lu_solve(D, v - a)  # elementwise, no LAPACK call (see _linalg)
     return jnp.concatenate([u_r, u_f]), S[:, 0] + matvec(S[:, 1:], u_r)
 
 

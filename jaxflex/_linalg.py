@@ -24,11 +24,14 @@ Why not ``jax.scipy.linalg.cho_solve`` / ``jnp.linalg.solve``:
   hundred fused elementwise operations (benchmarks/RESULTS.md measures the cost
   against LAPACK).
 
-Both functions are differentiable like any ``jnp`` code.
+Every function is differentiable like any ``jnp`` code; :func:`spd_solve` and
+:func:`lu_solve`, the ones the right-hand side uses, carry their own derivative (see
+below).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -94,6 +97,57 @@ def cholesky_solve(M, b):
     return cholesky_substitute(cholesky_factor(M), b)
 
 
+def gauss_factor(A):
+    """Gauss elimination with partial pivoting of ``A`` (n, n), unrolled.
+
+    Returns:
+        ``(U, steps, det)``: the upper-triangular ``U``, per column ``j`` the one-hot
+        mask of the pivot row swapped into row ``j`` and the elimination factors, and
+        ``det A`` (from the pivots and the swaps). :func:`gauss_substitute` applies
+        them to any right-hand side.
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    U = A
+    det = jnp.ones((), A.dtype)
+    steps = []
+    for j in range(n):
+        below = jnp.where(rows >= j, jnp.abs(U[:, j]), -1.0)
+        piv = jnp.argmax(below)
+        # Swap rows j and piv with one-hot masks (elementwise, no gather).
+        at_piv = rows == piv
+        row_piv = jnp.sum(jnp.where(at_piv[:, None], U, 0.0), axis=0)
+        U = jnp.where((rows == j)[:, None], row_piv[None, :],
+                      jnp.where(at_piv[:, None], U[j][None, :], U))
+        pivot = U[j, j]
+        det = det * jnp.where(piv == j, pivot, -pivot)
+        factors = jnp.where(rows > j, U[:, j] / pivot, 0.0)
+        U = U - factors[:, None] * U[j][None, :]
+        steps.append((at_piv, factors))
+    return U, steps, det
+
+
+def gauss_substitute(U, steps, b):
+    """Solve ``A x = b`` (b (n,)) with the elimination ``(U, steps)`` of :func:`gauss_factor`.
+
+    Linear in ``b``: the row swaps and eliminations recorded for ``A``, then back
+    substitution with ``U``.
+    """
+    n = U.shape[-1]
+    rows = jnp.arange(n)
+    for j, (at_piv, factors) in enumerate(steps):
+        b_piv = jnp.sum(jnp.where(at_piv, b, 0.0))
+        b = jnp.where(rows == j, b_piv, jnp.where(at_piv, b[j], b))
+        b = b - factors * b[j]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = b[i]
+        for k in range(i + 1, n):
+            s = s - U[i, k] * x[k]
+        x[i] = s / U[i, i]
+    return jnp.stack(x)
+
+
 def gauss_solve(A, b):
     """Solve ``A x = b`` (A (n, n), b (n,)) by Gauss elimination with partial pivoting.
 
@@ -103,27 +157,51 @@ def gauss_solve(A, b):
         factorization. A singular ``A`` gives inf/NaN in ``x`` and a ``det`` of 0 or NaN
         (test it with ``~(|det| > tol)``).
     """
-    n = A.shape[-1]
-    rows = jnp.arange(n)
-    Ab = jnp.concatenate([A, b[:, None]], axis=1)
-    det = jnp.ones((), A.dtype)
-    for j in range(n):
-        below = jnp.where(rows >= j, jnp.abs(Ab[:, j]), -1.0)
-        piv = jnp.argmax(below)
-        # Swap rows j and piv with one-hot masks (elementwise, no gather).
-        at_piv = (rows == piv)[:, None]
-        at_j = (rows == j)[:, None]
-        row_piv = jnp.sum(jnp.where(at_piv, Ab, 0.0), axis=0)
-        row_j = Ab[j]
-        Ab = jnp.where(at_j, row_piv[None, :], jnp.where(at_piv, row_j[None, :], Ab))
-        pivot = Ab[j, j]
-        det = det * jnp.where(piv == j, pivot, -pivot)
-        factors = jnp.where(rows > j, Ab[:, j] / pivot, 0.0)
-        Ab = Ab - factors[:, None] * Ab[j][None, :]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = Ab[i, n]
-        for k in range(i + 1, n):
-            s = s - Ab[i, k] * x[k]
-        x[i] = s / Ab[i, i]
-    return jnp.stack(x), det
+    U, steps, det = gauss_factor(A)
+    return gauss_substitute(U, steps, b), det
+
+
+# ------------------------------------------------------------ differentiable solves
+# Differentiating the unrolled eliminations op by op would carry every pivot, square
+# root and division into the reverse pass. The derivative of a solve is a solve with
+# the same factors, ``dx = A^-1 (db - dA x)``, so these two define it that way
+# (``jax.custom_jvp``: forward and reverse mode; the tangent is linear in
+# ``(dA, db)``, which JAX transposes for ``grad``). benchmarks/RESULTS.md measures
+# what it saves.
+
+
+@jax.custom_jvp
+def spd_solve(M, b):
+    """``M^-1 b`` for a symmetric positive definite ``M`` (n, n); ``b`` (n,) or (n, k).
+
+    :func:`cholesky_solve`, differentiated as a solve (``dx = M^-1 (db - dM x)``).
+    """
+    return cholesky_solve(M, b)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    M, b = primals
+    dM, db = tangents
+    L = cholesky_factor(M)
+    x = cholesky_substitute(L, b)
+    return x, cholesky_substitute(L, db - jnp.matmul(dM, x))
+
+
+@jax.custom_jvp
+def lu_solve(A, b):
+    """``A^-1 b`` for a general ``A`` (n, n), ``b`` (n,), by pivoted Gauss elimination.
+
+    :func:`gauss_solve` without the determinant, differentiated as a solve.
+    """
+    U, steps, _ = gauss_factor(A)
+    return gauss_substitute(U, steps, b)
+
+
+@lu_solve.defjvp
+def _lu_solve_jvp(primals, tangents):
+    A, b = primals
+    dA, db = tangents
+    U, steps, _ = gauss_factor(A)
+    x = gauss_substitute(U, steps, b)
+    return x, gauss_substitute(U, steps, db - matvec(dA, x))

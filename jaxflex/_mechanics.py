@@ -31,7 +31,7 @@ import numpy as np
 
 from ._checks import check_state
 from ._custom_types import Array, Float
-from ._linalg import cholesky_solve, matvec
+from ._linalg import matvec, spd_solve
 from ._modes import cantilever_roots, modal_integrals
 from ._robot import Robot, validate_robot
 
@@ -278,11 +278,11 @@ def _slopes(xi, lengths, n_modes: int):
 def _spd_solve(M, b):
     """Solve ``M x = b`` for symmetric positive definite ``M``; ``b`` (n,) or (n, k).
 
-    An unrolled elementwise Cholesky (:func:`jaxflex._linalg.cholesky_solve`), not
+    An unrolled elementwise Cholesky (:func:`jaxflex._linalg.spd_solve`), not
     LAPACK: under ``vmap`` over several CPU devices jaxlib's batched LAPACK calls
     deadlock (see that module), and benchmarks/RESULTS.md measures the two.
     """
-    return cholesky_solve(M, b)
+    return spd_solve(M, b)
 
 
 def _generalized_forces(robot: Robot, z, zd, u) -> Array:

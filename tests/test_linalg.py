@@ -11,7 +11,9 @@ from jaxflex._linalg import (
     cholesky_solve,
     cholesky_substitute,
     gauss_solve,
+    lu_solve,
     matvec,
+    spd_solve,
 )
 
 RTOL = 1e-12  # relative to the condition-scaled size of the answer
@@ -97,3 +99,40 @@ def test_matvec_matches_numpy():
     rng = np.random.default_rng(8)
     A, x = rng.standard_normal((4, 7)), rng.standard_normal(7)
     np.testing.assert_allclose(matvec(A, x), A @ x, rtol=1e-14, atol=1e-14)
+
+
+def test_custom_derivatives_of_the_solves_match_lapack_and_finite_differences():
+    # spd_solve and lu_solve define their derivative as a solve (custom_jvp). Check
+    # reverse mode against LAPACK's autodiff, forward mode against central
+    # differences, both for the matrix and the right-hand side, and under vmap.
+    rng = np.random.default_rng(11)
+    A = jnp.asarray(rng.standard_normal((5, 5)) + 2 * np.eye(5))
+    M = A @ A.T + np.eye(5)
+    b = jnp.asarray(rng.standard_normal(5))
+    B = jnp.asarray(rng.standard_normal((5, 3)))
+    S = jnp.asarray(rng.standard_normal((5, 5)))
+    S = S + S.T  # M is symmetric: perturb it symmetrically
+    cases = [
+        (spd_solve, jnp.linalg.solve, M, b, S),
+        (spd_solve, jnp.linalg.solve, M, B, S),
+        (lu_solve, jnp.linalg.solve, A, b,
+         jnp.asarray(rng.standard_normal((5, 5)))),
+    ]
+    for ours, lapack, X, c, dX in cases:
+        w = jnp.asarray(rng.standard_normal(c.shape))
+        for argnum in (0, 1):
+            g_ours = jax.grad(lambda *a: jnp.sum(w * ours(*a)), argnums=argnum)(X, c)
+            g_ref = jax.grad(lambda *a: jnp.sum(w * lapack(*a)), argnums=argnum)(X, c)
+            if argnum == 0 and ours is not lu_solve:  # symmetric directions only
+                g_ours, g_ref = jnp.sum(g_ours * S), jnp.sum(g_ref * S)
+            np.testing.assert_allclose(g_ours, g_ref, rtol=1e-10, atol=1e-12)
+        dc = jnp.asarray(rng.standard_normal(c.shape))
+        _, tangent = jax.jvp(ours, (X, c), (dX, dc))
+        h = 1e-6
+        fd = (ours(X + h * dX, c + h * dc) - ours(X - h * dX, c - h * dc)) / (2 * h)
+        np.testing.assert_allclose(tangent, fd, rtol=1e-7, atol=1e-9)
+    batched = jax.vmap(jax.grad(lambda a, c: jnp.sum(lu_solve(a, c) ** 2)))(
+        jnp.stack([A, A.T]), jnp.stack([b, -b]))
+    np.testing.assert_allclose(
+        batched[1], jax.grad(lambda a: jnp.sum(jnp.linalg.solve(a, -b) ** 2))(A.T),
+        rtol=1e-10)
