@@ -36,8 +36,8 @@ def _prefer_sequential_cpu_schedule():
     with ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the paper maneuver
     ran in 0.36 s instead of 0.54 s on a 2-core CPU (benchmarks/RESULTS.md). XLA
     reads ``XLA_FLAGS`` when its CPU backend starts, so this only takes effect if
-    jaxflex is imported before JAX computes anything. A user's own setting of the flag wins, and
-    ``JAXFLEX_XLA_FLAGS=0`` leaves ``XLA_FLAGS`` alone. jaxlib builds older than 0.5
+    jaxflex is imported before JAX computes anything. A user's own setting of the
+    flag wins, and ``JAXFLEX_XLA_FLAGS=0`` leaves ``XLA_FLAGS`` alone. jaxlib builds older than 0.5
     may not know the flag (XLA aborts on unknown flags), so it is not set there.
     """
     if _os.environ.get("JAXFLEX_XLA_FLAGS", "1") == "0":

@@ -86,11 +86,17 @@ def _combine(coef, X):
     return jnp.sum(coef.reshape((-1,) + (1,) * (X.ndim - 1)) * X, axis=0)
 
 
+def _tip_basis(robot: Robot, i: int):
+    """Basis values ``(1, l, Phi_1(l), ..)`` at the tip of link i: the deflected tip is
+    ``sum_a tip[a] f_a``, for positions, velocities and bias accelerations alike."""
+    return jnp.concatenate([jnp.ones(1), robot.link_length[i][None],
+                            jnp.asarray(_tip_values(robot.n_modes))])
+
+
 def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
     # Built from broadcasts against constant one-hot patterns rather than scatters
     # (``.at[].set``): XLA compiles and runs the fused elementwise form much faster.
-    n, ne, N = robot.n, robot.n_modes, robot.n_links
-    tips = _tip_values(ne)
+    n, N = robot.n, robot.n_links
     th0 = z[2]
     R0 = _rot(th0)
     d = robot.shoulder
@@ -127,8 +133,7 @@ def _kinematics(robot: Robot, z, zd=None) -> _Kinematics:
         Ps.append(P)
         roots.append(G0)
         # Root of the next link = deflected tip POSITION of this one (xi = l).
-        length = robot.link_length[i]
-        coef = jnp.concatenate([jnp.ones(1), length[None], jnp.asarray(tips)])
+        coef = _tip_basis(robot, i)
         G0 = _combine(coef, G)
         P0 = _combine(coef, P)
         c0 = None if c is None else _combine(coef, c)
@@ -147,7 +152,7 @@ def _mass_and_bias(robot: Robot, z, zd=None):
     """``(M, h)`` at one state; ``h = 0`` when ``zd`` is not given.
 
     Hubs and payload are point masses at a link's root (basis function 1) and at the
-    last tip (the basis combination ``coef`` of ``_kinematics``), so they fold into
+    last tip (the basis combination ``_tip_basis``), so they fold into
     the links' Gram matrices, and all links and both outputs go through ONE
     contraction ``sum_{l,a,b,k} W_lab G_laki [G_lbkj | c_lbk]`` (two dots), where the
     per-link, per-body products of the first version took 20 kernels: 1.7x faster
@@ -164,9 +169,7 @@ def _mass_and_bias(robot: Robot, z, zd=None):
     root[0, 0] = 1.0
     last = np.zeros(N)
     last[-1] = 1.0
-    tip = jnp.concatenate(
-        [jnp.ones(1), robot.link_length[-1][None], jnp.asarray(_tip_values(ne))]
-    )
+    tip = _tip_basis(robot, N - 1)
     W = (W + robot.hub_mass[:, None, None] * root
          + (robot.payload_mass * last)[:, None, None] * (tip[:, None] * tip[None, :]))
     right = G if zd is None else jnp.concatenate([G, jnp.stack(kin.c)[..., None]], axis=-1)
@@ -275,16 +278,6 @@ def _slopes(xi, lengths, n_modes: int):
     return _shape_derivatives((xi / lengths)[:, None], lam, 1) * (lam / lengths[:, None])
 
 
-def _spd_solve(M, b):
-    """Solve ``M x = b`` for symmetric positive definite ``M``; ``b`` (n,) or (n, k).
-
-    An unrolled elementwise Cholesky (:func:`jaxflex._linalg.spd_solve`), not
-    LAPACK: under ``vmap`` over several CPU devices jaxlib's batched LAPACK calls
-    deadlock (see that module), and benchmarks/RESULTS.md measures the two.
-    """
-    return spd_solve(M, b)
-
-
 def _generalized_forces(robot: Robot, z, zd, u) -> Array:
     """``E u - h - K z - C zd`` and the mass matrix, for one state."""
     M, h = _mass_and_bias(robot, z, zd)
@@ -298,7 +291,7 @@ def _generalized_forces(robot: Robot, z, zd, u) -> Array:
 
 def _forward_dynamics(robot: Robot, z, zd, u) -> Array:
     M, rhs = _generalized_forces(robot, z, zd, u)
-    return _spd_solve(M, rhs)
+    return spd_solve(M, rhs)  # elementwise Cholesky, no LAPACK call (see _linalg)
 
 
 def _momentum(robot: Robot, z, zd):

@@ -26,7 +26,7 @@ import numpy as np
 from ._checks import check_finite, is_concrete
 from ._controllers import AbstractController, OpenLoop, Prepared, closed_loop, solve_plant
 from ._custom_types import Array, Float, Int
-from ._linalg import gauss_solve
+from ._linalg import gauss_factor
 from ._maneuver import Maneuver, reference
 from ._mechanics import _tip_deflections
 from ._robot import Robot, validate_robot
@@ -224,8 +224,8 @@ def _simulate(
     def at_save(t, zi, zdi, xsi, ph):
         plant = solve_plant(robot, zi, zdi)
         u = controller.control(ph, t, zi, zdi, xsi, robot, maneuver, prepared, plant)
-        D = plant.SE[:p, :p]  # decoupling matrix C0 M^-1 E1
-        det = gauss_solve(D, jnp.zeros(p))[1]
+        D = plant.solve(plant.E[:, :p])[:p]  # decoupling matrix C0 M^-1 E1
+        det = gauss_factor(D)[2]
         health = jnp.abs(det) / jnp.prod(jnp.linalg.norm(D, axis=0))
         return u, reference(maneuver, t)[0], health
 
