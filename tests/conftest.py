@@ -7,3 +7,21 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+# Test modules that share compiled programs run on the same pytest-xdist worker (the
+# README's test command runs two): tests/test_tuning.py tunes the closed-loop problem
+# whose gradient tests/test_gradients.py compiles (shared in memory), and notebook 01's
+# small reproduction is the same program as tests/test_reproduce.py's (shared through
+# the persistent compilation cache). Every other module is a group of its own, so that
+# its module-scoped fixtures run once.
+_SHARED_GROUP = {"test_tuning": "test_gradients", "test_notebooks": "test_reproduce"}
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    for item in items:
+        stem = item.path.stem
+        item.add_marker(pytest.mark.xdist_group(_SHARED_GROUP.get(stem, stem)))
