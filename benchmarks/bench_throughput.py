@@ -280,7 +280,9 @@ def bench(args) -> dict:
                        status_counts=res.summary.get("counts"),
                        compile_wall=tm["compile_s"], compile_cpu=tm["compile_cpu_s"],
                        run_wall=tm["run_s"], run_cpu=tm["run_cpu_s"],
-                       maneuvers_per_s_wall=size / tm["run_s"],
+                       batch_max_steps=tm["batch_max_steps"], n_rerun=tm["n_rerun"],
+                       rerun_wall=tm["rerun_s"],  # the stragglers alone, compile included
+                       maneuvers_per_s_wall=size / (tm["run_s"] + tm["rerun_s"]),
                        maneuvers_per_s_cpu=size / tm["run_cpu_s"],
                        sample_step_cpu_us=1e6 * tm["run_cpu_s"] / steps.max() / size,
                        steps_max=int(steps.max()),

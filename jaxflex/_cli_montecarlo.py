@@ -47,6 +47,13 @@ def add_parser(subparsers):
                         help="relative tolerance of the adaptive solver (default: 1e-7)")
     parser.add_argument("--atol", type=float, default=1e-9,
                         help="absolute tolerance of the adaptive solver (default: 1e-9)")
+    parser.add_argument("--max-steps", type=int, default=100_000,
+                        help="solver step limit per phase of a sample (default: 100000)")
+    parser.add_argument("--batch-max-steps", type=int, default=None,
+                        help="step budget per phase of a sample inside a batch; a sample "
+                             "that exhausts it is finished alone afterwards with "
+                             "--max-steps, so one slow sample does not hold its batch "
+                             "(default: 1000 per simulated second, at least 2000)")
     parser.add_argument("--out", default="montecarlo",
                         help="output folder, created if missing (default: ./montecarlo)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -73,6 +80,10 @@ def _check(args):
                          f"--t-final = {args.t_final} s")
     if args.n_save < 2:
         raise UsageError(f"--n-save = {args.n_save}; expected an integer >= 2")
+    for name in ("max_steps", "batch_max_steps"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise UsageError(f"--{name.replace('_', '-')} = {value}; expected an integer >= 1")
     for name in ("rtol", "atol"):
         value = getattr(args, name)
         if not (math.isfinite(value) and value > 0):
@@ -99,6 +110,7 @@ def run(args) -> int:
     result = monte_carlo(
         robot, controller, args.n, seed=args.seed, t_final=args.t_final, chunk=args.chunk,
         progress=not args.no_progress, n_save=args.n_save, rtol=args.rtol, atol=args.atol,
+        max_steps=args.max_steps, batch_max_steps=args.batch_max_steps,
     )
     save_npz(result, out / "results.npz")
     summary = dict(result.summary)
@@ -106,6 +118,7 @@ def run(args) -> int:
         "n": args.n, "stabilizer": args.stabilizer, "t_switch": args.t_switch,
         "seed": args.seed, "chunk": args.chunk, "t_final": args.t_final,
         "n_save": args.n_save, "rtol": args.rtol, "atol": args.atol,
+        "max_steps": args.max_steps, "batch_max_steps": summary["timing"]["batch_max_steps"],
         "robot": robot.label, "command": "jaxflex " + " ".join(sys.argv[1:]),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
@@ -129,7 +142,9 @@ def run(args) -> int:
     timing = summary["timing"]
     print(f"{args.n} samples ({args.stabilizer}, seed {args.seed}): "
           + ", ".join(f"{k} {v}" for k, v in counts.items()))
-    print(f"compile {timing['compile_s']:.1f} s, run {timing['run_s']:.1f} s "
+    rerun = (f" + {timing['rerun_s']:.1f} s re-running {timing['n_rerun']} samples alone"
+             if timing["n_rerun"] else "")
+    print(f"compile {timing['compile_s']:.1f} s, run {timing['run_s']:.1f} s{rerun} "
           f"({timing['maneuvers_per_s']:.3g} maneuvers/s)")
     for name in ("peak_tip_deflection[link1]", "settling_time", "residual_energy"):
         st = summary["metrics"].get(name)

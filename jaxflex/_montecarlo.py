@@ -32,6 +32,19 @@ at once, on two devices or within one program (jaxflex/_linalg.py); the simulati
 has none (its small solves are elementwise). Only the metrics, statuses,
 the sampled inputs and the tip deflections come back to the host.
 
+Stragglers
+----------
+Under ``vmap`` the adaptive solves of a chunk run in lockstep: the chunk takes as
+many steps as its slowest sample. One sample that grinds towards ``max_steps``
+(100,000 by default, where a scattered paper maneuver needs ~7,000) would hold its
+whole chunk for ~15 times its normal time. So inside a chunk every sample gets a
+step budget, ``batch_max_steps`` (default ``1000 * t_final`` steps, at least 2,000,
+at most ``max_steps``); a sample that runs out of it is set aside and simulated
+again ALONE, after the chunks, with the full ``max_steps``. Its result is the one
+that a batch without the budget would have given (the same solve; only the limit
+differs), so the results do not depend on the budget either; ``summary["timing"]``
+counts the re-runs and their time.
+
 A sample whose simulation fails never aborts the batch: its metrics are NaN, its
 status (:class:`jaxflex.Status`) and the readable reason (:func:`jaxflex.status_message`)
 are reported, and it is counted in the summary. A sample whose drawn inputs are not
@@ -64,6 +77,7 @@ from __future__ import annotations
 import abc
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
@@ -77,7 +91,7 @@ from ._custom_types import Array, Float, Int
 from ._maneuver import Maneuver
 from ._metrics import Metrics, metric_names, trajectory_metrics
 from ._robot import Robot, validate_robot
-from ._simulate import Status, simulate, status_message
+from ._simulate import DEFAULT_MAX_STEPS, Status, simulate, status_message
 
 __all__ = [
     "AbstractScatter",
@@ -515,6 +529,7 @@ def monte_carlo(
     devices: Sequence | None = None,
     progress: bool = True,
     save_tips: bool = True,
+    batch_max_steps: int | None = None,
     **simulate_kwargs,
 ) -> MonteCarloResult:
     """Simulate ``n`` scattered maneuvers and collect their metrics (never aborts).
@@ -534,6 +549,11 @@ def monte_carlo(
         progress: show a tqdm bar (maneuvers/s and ETA, updated per chunk).
         save_tips: keep the tip deflection time series of every sample (for the
             envelope plot), ``n * n_save * N`` floats.
+        batch_max_steps: step budget of a sample inside a chunk (per phase); a sample
+            that exhausts it is simulated again alone, with ``max_steps``, after the
+            chunks (see "Stragglers" above). Default ``1000 * t_final``, at least
+            2,000, at most ``max_steps``; ``batch_max_steps >= max_steps`` turns the
+            re-runs off.
         **simulate_kwargs: passed to :func:`jaxflex.simulate` (``n_save``, ``rtol``,
             ``atol``, ``solver``, ``dt``, ``max_steps``, ...).
 
@@ -575,6 +595,10 @@ def monte_carlo(
     distribution.check(robot, maneuver)
     if "throw" in simulate_kwargs:
         raise ValueError("throw is not an option of monte_carlo: failed samples are reported")
+    max_steps = _check_int("max_steps", simulate_kwargs.pop("max_steps", DEFAULT_MAX_STEPS), 1)
+    if batch_max_steps is None:
+        batch_max_steps = min(max_steps, max(2_000, int(np.ceil(1_000 * t_final))))
+    batch_max_steps = min(_check_int("batch_max_steps", batch_max_steps, 1), max_steps)
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("devices is empty; expected at least one jax device")
@@ -599,24 +623,42 @@ def monte_carlo(
                smoothing=0.3)
     bar.set_description("compiling")
     t0, c0 = time.perf_counter(), time.process_time()
-    cache_key = _cache_key(static, params, t_final, save_tips, simulate_kwargs, devices, size)
+    batch_kwargs = dict(simulate_kwargs, max_steps=batch_max_steps)
+    draw_fn = _make_prepare_fn(static)
+    drawn0 = jax.eval_shape(draw_fn, indices_of(0), seed_host, params)
+
+    def compile_draw():
+        return draw_fn.lower(indices_of(0), seed_host, params).compile()
+
+    def compile_sim(kwargs, mesh_, sharding, batch):
+        def spec(x):
+            return jax.ShapeDtypeStruct((batch,) + x.shape[1:], x.dtype, sharding=sharding)
+
+        fn = _make_chunk_fn(static, t_final, save_tips, kwargs, mesh_)
+        replicated_ = NamedSharding(mesh_, PartitionSpec())
+        params_ = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                              sharding=replicated_), params)
+        return fn.lower(*jax.tree.map(spec, drawn0[1:]), params_).compile()
+
+    def cached(key, build):
+        program = _COMPILED.get(key) if key is not None else None
+        if program is None:
+            program = build()
+            if key is not None:
+                _COMPILED[key] = program
+                while len(_COMPILED) > _CACHE_SIZE:
+                    _COMPILED.pop(next(iter(_COMPILED)))
+        return program
+
+    cache_key = _cache_key(static, params, t_final, save_tips, batch_kwargs, devices, size)
     compiled = _COMPILED.get(cache_key) if cache_key is not None else None
     if compiled is None:
-        draw_fn = _make_prepare_fn(static)
-        draw = draw_fn.lower(indices_of(0), seed_host, params).compile()
-        drawn0 = jax.eval_shape(draw_fn, indices_of(0), seed_host, params)
-        fn = _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh)
-        sim = fn.lower(
-            *jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
-                                                         sharding=batch_sharding),
-                          drawn0[1:]),
-            params_dev,
-        ).compile()
-        compiled = (draw, sim)
-        if cache_key is not None:
-            _COMPILED[cache_key] = compiled
-            while len(_COMPILED) > _CACHE_SIZE:
-                _COMPILED.pop(next(iter(_COMPILED)))
+        # The two programs compile side by side: XLA releases the GIL while it compiles.
+        with ThreadPoolExecutor(2) as pool:
+            draw_job = pool.submit(compile_draw)
+            sim_job = pool.submit(compile_sim, batch_kwargs, mesh, batch_sharding, size)
+            compiled = (draw_job.result(), sim_job.result())
+        cached(cache_key, lambda: compiled)
     compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     bar.set_description("simulating")
     bar.reset(total=n)  # the rate and ETA count from here, not from the compile
@@ -626,10 +668,16 @@ def monte_carlo(
     pending = None
     draw, sim = compiled
 
+    stragglers = []  # (index, inputs of the sample, leading axis 1) out of step budget
+
     def fetch(pending):
-        (drawn, finite), out, count = pending
+        c, (drawn, finite), inputs, out, count = pending
         metrics, status, num_steps, tips, ts = _to_host(out)
         outputs.append((drawn, metrics, status, ~finite, num_steps, tips, ts))
+        if batch_max_steps < max_steps:
+            for i in np.flatnonzero(np.asarray(status)[:count] == Status.MAX_STEPS):
+                stragglers.append((c * size + int(i),
+                                   jax.tree.map(lambda x, i=i: x[i:i + 1], inputs)))
         bar.update(count)
 
     for c in range(n_chunks):
@@ -637,17 +685,38 @@ def monte_carlo(
         # chunk: the samples depend on (seed, index) only); the simulation is spread
         # over the mesh.
         drawn, finite, safe, gains = jax.device_get(draw(indices_of(c), seed_host, params))
+        inputs = (finite, safe, gains)
         out = sim(*jax.tree.map(lambda x: _global_array(np.asarray(x), batch_sharding),
-                                (finite, safe, gains)), params_dev)
+                                inputs), params_dev)
         if pending is not None:  # fetch the previous chunk while this one runs
             fetch(pending)
-        pending = ((drawn, finite), out, min(size, n - c * size))
+        pending = (c, (drawn, finite), inputs, out, min(size, n - c * size))
     fetch(pending)
     run_s, run_cpu_s = time.perf_counter() - t1, time.process_time() - c1
     bar.close()
 
     merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outputs)
     drawn, metrics, status, invalid, num_steps, tips, ts = merged
+
+    # The stragglers, one at a time on the first device, with the full step limit.
+    t2 = time.perf_counter()
+    if stragglers:
+        alone = Mesh(np.asarray(devices[:1]), (_BATCH,))
+        alone_sharding = NamedSharding(alone, PartitionSpec(_BATCH))
+        alone_kwargs = dict(simulate_kwargs, max_steps=max_steps)
+        key = _cache_key(static, params, t_final, save_tips, alone_kwargs, devices[:1], 1)
+        sim1 = cached(key, lambda: compile_sim(alone_kwargs, alone, alone_sharding, 1))
+        params1 = jax.tree.map(
+            lambda x: _global_array(np.asarray(x), NamedSharding(alone, PartitionSpec())),
+            params)
+        for index, inputs in tqdm(stragglers, desc="re-running alone", unit="maneuvers",
+                                  disable=not progress, dynamic_ncols=True):
+            out = _to_host(sim1(*jax.tree.map(
+                lambda x: _global_array(np.asarray(x), alone_sharding), inputs), params1))
+            for merged_leaves, new in ((metrics, out[0]), (status, out[1]),
+                                       (num_steps, out[2]), (tips, out[3])):
+                jax.tree.map(lambda a, b: a.__setitem__(index, b[0]), merged_leaves, new)
+    rerun_s = time.perf_counter() - t2
     status = np.asarray(status, dtype=np.int32)
     reasons = tuple(
         status_message(s) + (_INVALID if bad else "") for s, bad in zip(status, invalid)
@@ -663,7 +732,10 @@ def monte_carlo(
             "compile_cpu_s": compile_cpu_s,
             "run_s": run_s,
             "run_cpu_s": run_cpu_s,
-            "maneuvers_per_s": n / run_s if run_s > 0 else None,
+            "maneuvers_per_s": n / (run_s + rerun_s) if run_s + rerun_s > 0 else None,
+            "batch_max_steps": batch_max_steps,
+            "n_rerun": len(stragglers),
+            "rerun_s": rerun_s,
             "num_steps_mean": float(np.mean(num_steps)),
             "num_steps_max": int(np.max(num_steps)),
         },

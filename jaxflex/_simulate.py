@@ -139,6 +139,10 @@ def _diverged(t, state, args, **kwargs):
     return ~(big < DIVERGENCE_LIMIT)  # also True for NaN
 
 
+#: Default step limit per phase of :func:`simulate`.
+DEFAULT_MAX_STEPS = 100_000
+
+
 #: Initial step of the adaptive controller, s. Given explicitly so diffrax does not
 #: trace the right-hand side a second time to pick one; the PID controller grows it
 #: by up to 10x per step, so a small value costs a handful of steps.
@@ -325,7 +329,7 @@ def simulate(
     rtol: float = 1e-7,
     atol: float = 1e-9,
     dt: float | None = None,
-    max_steps: int = 100_000,
+    max_steps: int = DEFAULT_MAX_STEPS,
     adjoint: diffrax.AbstractAdjoint | None = None,
     running_cost: Callable | None = None,
     throw: bool = True,
@@ -407,7 +411,7 @@ def simulate_batch(
     _, sample_ctrl, ts, t_final = _prepare_inputs(
         sample_robot, first, sample_ctrl, t_final, kwargs.get("n_save", 201), kwargs.get("ts"),
         kwargs.get("rtol", 1e-7), kwargs.get("atol", 1e-9), kwargs.get("dt"),
-        kwargs.get("max_steps", 100_000),
+        kwargs.get("max_steps", DEFAULT_MAX_STEPS),
     )
     if controller_axis is None or not isinstance(controller, AbstractController):
         controller = sample_ctrl  # (a plain function is wrapped as OpenLoop)
@@ -415,7 +419,7 @@ def simulate_batch(
     adjoint = kwargs.get("adjoint") or diffrax.RecursiveCheckpointAdjoint()
     return _batch_jit(
         robot, maneuvers, controller, t_final, ts, solver, kwargs.get("rtol", 1e-7),
-        kwargs.get("atol", 1e-9), kwargs.get("dt"), int(kwargs.get("max_steps", 100_000)),
+        kwargs.get("atol", 1e-9), kwargs.get("dt"), int(kwargs.get("max_steps", DEFAULT_MAX_STEPS)),
         adjoint, kwargs.get("running_cost"), robot_axis, controller_axis,
     )
 

@@ -1,10 +1,12 @@
-"""Monte Carlo runner, metrics, plots and CLI (lean: 3 compiled programs in all).
+"""Monte Carlo runner, metrics, plots and CLI (lean: 4 compiled programs in all).
 
-One compiled chunk program in this process (n = 8 in one chunk of 8) and two in a
-subprocess with two host CPU devices (chunk 4 on one device; chunk 4 over two
-devices), started first so the compilations overlap. A distribution that poisons
-some samples (NaN stiffness, so their solve never finishes) checks that failures
-are reported per sample and never abort the batch.
+One compiled chunk program in this process (n = 8 in one chunk of 8, with a step
+budget per sample of ``BATCH_CAP`` that sends some samples to the one-sample re-run
+program) and two in a subprocess with two host CPU devices (chunk 4 on one device;
+chunk 4 over two devices; no budget), started first so the compilations overlap.
+The two runs agreeing shows that the re-runs give what the batch would have. A
+distribution that poisons some samples (NaN stiffness, so their solve never
+finishes) checks that failures are reported per sample and never abort the batch.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ N, SEED, T_FINAL = 8, 1, 0.5
 KW = dict(n_save=11, rtol=1e-6, atol=1e-9, max_steps=1000)
 STABILIZER, T_SWITCH = "composite", 0.25
 TOL = dict(rtol=1e-9, atol=1e-12)  # same samples computed in differently shaped batches
+# Step budget inside a chunk (per phase) of this process's runs: the good samples take
+# 170-200 steps per phase, so some of them (and the stiff ones) are re-run alone.
+BATCH_CAP = 190
 
 
 class PoisonedScatter(AbstractScatter):
@@ -67,10 +72,10 @@ def problem():
     return robot, controller, PoisonedScatter(Scatter())
 
 
-def run(chunk, devices=None, seed=SEED):
+def run(chunk, devices=None, seed=SEED, **extra):
     robot, controller, dist = problem()
     return monte_carlo(robot, controller, N, seed=seed, t_final=T_FINAL, chunk=chunk,
-                       distribution=dist, devices=devices, progress=False, **KW)
+                       distribution=dist, devices=devices, progress=False, **KW, **extra)
 
 
 _SUBPROCESS = textwrap.dedent(
@@ -113,7 +118,7 @@ def two_devices(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def result(two_devices) -> MonteCarloResult:
-    return run(chunk=8)
+    return run(chunk=8, batch_max_steps=BATCH_CAP)
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -177,6 +182,8 @@ def test_bad_arguments_raise_before_compiling():
         (dict(n=4, distribution="uniform"), "distribution"),
         (dict(n=4, throw=True), "throw"),
         (dict(n=4, devices=[]), "devices"),
+        (dict(n=4, batch_max_steps=0), "batch_max_steps = 0"),
+        (dict(n=4, max_steps=2.5), "max_steps = 2.5"),
     ):
         with pytest.raises(ValueError, match=match):
             monte_carlo(robot, controller, progress=False, **kwargs)
@@ -208,6 +215,11 @@ def test_statuses_failures_and_summary(result):
     assert s["counts"]["OK"] == int(result.ok.sum())
     assert s["counts"]["MAX_STEPS"] == int(stiff.sum())
     assert s["counts"]["NONFINITE"] == int(invalid.sum())
+    # The stiff samples and some good ones ran out of the chunk's step budget and were
+    # finished alone (the good ones OK: the agreement with the subprocess's unbudgeted
+    # runs is checked below).
+    assert s["timing"]["batch_max_steps"] == BATCH_CAP
+    assert int(stiff.sum()) < s["timing"]["n_rerun"] < int((~invalid).sum())
     assert [f["index"] for f in s["failures"]] == list(np.flatnonzero(bad))
     tip = s["metrics"]["peak_tip_deflection[link1]"]
     assert tip["n_finite"] == int(result.ok.sum())
@@ -251,7 +263,7 @@ def test_same_seed_same_results_whatever_chunk_and_devices(result, two_devices):
 
 
 def test_another_seed_reuses_the_compiled_program(result):
-    again = run(chunk=8, seed=SEED + 1)
+    again = run(chunk=8, seed=SEED + 1, batch_max_steps=BATCH_CAP)
     assert again.summary["timing"]["compile_s"] < 1.0  # cache hit: nothing recompiled
     assert not np.allclose(again.samples.maneuver.y0, result.samples.maneuver.y0)
 
@@ -296,6 +308,8 @@ def test_cli(result, tmp_path, monkeypatch, capsys):
     assert "--out" in capsys.readouterr().err
     assert cli_main(["montecarlo", "--n", "4", "--t-final", "2", "--out", str(tmp_path)]) == 2
     assert "--t-switch" in capsys.readouterr().err  # 5 s default switch after t_final
+    assert cli_main(["montecarlo", "--n", "4", "--batch-max-steps", "0"]) == 2
+    assert "--batch-max-steps = 0" in capsys.readouterr().err
     # the writing path, with the simulation replaced by the fixture's result
     seen = {}
 
@@ -310,10 +324,12 @@ def test_cli(result, tmp_path, monkeypatch, capsys):
     assert cli_main(argv) == 0
     assert seen["n"] == N and seen["seed"] == 5 and seen["chunk"] == 4
     assert seen["t_final"] == 8.0 and seen["stabilizer"] == "velocity"
+    assert seen["max_steps"] == 100_000 and seen["batch_max_steps"] is None
     for name in ("results.npz", "summary.json", "histograms.png", "tip_envelope.png",
                  "scatter.png"):
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["options"]["seed"] == 5
+    assert summary["options"]["batch_max_steps"] == BATCH_CAP  # the fixture's, as run
     printed = capsys.readouterr().out
     assert "MAX_STEPS" in printed and "NONFINITE" in printed
