@@ -77,7 +77,6 @@ from __future__ import annotations
 import abc
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
@@ -653,11 +652,10 @@ def monte_carlo(
     cache_key = _cache_key(static, params, t_final, save_tips, batch_kwargs, devices, size)
     compiled = _COMPILED.get(cache_key) if cache_key is not None else None
     if compiled is None:
-        # The two programs compile side by side: XLA releases the GIL while it compiles.
-        with ThreadPoolExecutor(2) as pool:
-            draw_job = pool.submit(compile_draw)
-            sim_job = pool.submit(compile_sim, batch_kwargs, mesh, batch_sharding, size)
-            compiled = (draw_job.result(), sim_job.result())
+        # One after the other: XLA already compiles the simulation on both cores of a
+        # small CPU, and compiling the draw beside it made the pair slower (29.7 s wall
+        # against 24.0 s, paper robot, 2 cores).
+        compiled = (compile_draw(), compile_sim(batch_kwargs, mesh, batch_sharding, size))
         cached(cache_key, lambda: compiled)
     compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     bar.set_description("simulating")
