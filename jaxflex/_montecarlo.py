@@ -624,7 +624,6 @@ def monte_carlo(
     t0, c0 = time.perf_counter(), time.process_time()
     batch_kwargs = dict(simulate_kwargs, max_steps=batch_max_steps)
     draw_fn = _make_prepare_fn(static)
-    drawn0 = jax.eval_shape(draw_fn, indices_of(0), seed_host, params)
 
     def compile_draw():
         return draw_fn.lower(indices_of(0), seed_host, params).compile()
@@ -633,6 +632,7 @@ def monte_carlo(
         def spec(x):
             return jax.ShapeDtypeStruct((batch,) + x.shape[1:], x.dtype, sharding=sharding)
 
+        drawn0 = jax.eval_shape(draw_fn, indices_of(0), seed_host, params)
         fn = _make_chunk_fn(static, t_final, save_tips, kwargs, mesh_)
         replicated_ = NamedSharding(mesh_, PartitionSpec())
         params_ = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
@@ -649,14 +649,12 @@ def monte_carlo(
                     _COMPILED.pop(next(iter(_COMPILED)))
         return program
 
+    # The two programs compile one after the other: XLA already compiles the
+    # simulation on both cores of a small CPU, and compiling the draw beside it in a
+    # thread made the pair slower (29.7 s wall against 24.0-29.7 s, paper robot).
     cache_key = _cache_key(static, params, t_final, save_tips, batch_kwargs, devices, size)
-    compiled = _COMPILED.get(cache_key) if cache_key is not None else None
-    if compiled is None:
-        # One after the other: XLA already compiles the simulation on both cores of a
-        # small CPU, and compiling the draw beside it made the pair slower (29.7 s wall
-        # against 24.0 s, paper robot, 2 cores).
-        compiled = (compile_draw(), compile_sim(batch_kwargs, mesh, batch_sharding, size))
-        cached(cache_key, lambda: compiled)
+    draw, sim = cached(cache_key, lambda: (
+        compile_draw(), compile_sim(batch_kwargs, mesh, batch_sharding, size)))
     compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     bar.set_description("simulating")
     bar.reset(total=n)  # the rate and ETA count from here, not from the compile
@@ -664,7 +662,6 @@ def monte_carlo(
     outputs = []
     t1, c1 = time.perf_counter(), time.process_time()
     pending = None
-    draw, sim = compiled
 
     stragglers = []  # (index, inputs of the sample, leading axis 1) out of step budget
 
@@ -696,20 +693,23 @@ def monte_carlo(
     merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outputs)
     drawn, metrics, status, invalid, num_steps, tips, ts = merged
 
-    # The stragglers, one at a time on the first device, with the full step limit.
+    # The stragglers, one at a time with the full step limit, on a device of this
+    # process (with several hosts, each host re-runs them: its inputs are the same).
     t2 = time.perf_counter()
     if stragglers:
-        alone = Mesh(np.asarray(devices[:1]), (_BATCH,))
+        local = [d for d in devices if d.process_index == jax.process_index()][:1]
+        local = local or jax.local_devices()[:1]
+        alone = Mesh(np.asarray(local), (_BATCH,))
         alone_sharding = NamedSharding(alone, PartitionSpec(_BATCH))
         alone_kwargs = dict(simulate_kwargs, max_steps=max_steps)
-        key = _cache_key(static, params, t_final, save_tips, alone_kwargs, devices[:1], 1)
+        key = _cache_key(static, params, t_final, save_tips, alone_kwargs, local, 1)
         sim1 = cached(key, lambda: compile_sim(alone_kwargs, alone, alone_sharding, 1))
         params1 = jax.tree.map(
             lambda x: _global_array(np.asarray(x), NamedSharding(alone, PartitionSpec())),
             params)
         for index, inputs in tqdm(stragglers, desc="re-running alone", unit="maneuvers",
                                   disable=not progress, dynamic_ncols=True):
-            out = _to_host(sim1(*jax.tree.map(
+            out = jax.device_get(sim1(*jax.tree.map(
                 lambda x: _global_array(np.asarray(x), alone_sharding), inputs), params1))
             for merged_leaves, new in ((metrics, out[0]), (status, out[1]),
                                        (num_steps, out[2]), (tips, out[3])):

@@ -17,11 +17,23 @@ jax.config.update("jax_enable_x64", True)
 _SHARED_GROUP = {"test_tuning": "test_gradients", "test_notebooks": "test_reproduce"}
 
 
+# The groups with the most compile work first (longest first is what keeps the two
+# workers busy to the end; in alphabetical order the heavy notebooks/reproduce group
+# came last and ran alone: 1305 s, one core busy). Seconds per group, measured with
+# --durations in a fresh-cache run; the others follow in file order.
+_GROUP_COST = {"test_reproduce": 330, "test_gradients": 180, "test_montecarlo": 150,
+               "test_controllers": 140, "test_simulate": 120, "test_mechanics": 40}
+
+
 def pytest_collection_modifyitems(config, items):
     import pytest
 
     if not config.pluginmanager.hasplugin("xdist"):
         return
+    group = {}
     for item in items:
         stem = item.path.stem
-        item.add_marker(pytest.mark.xdist_group(_SHARED_GROUP.get(stem, stem)))
+        group[item] = _SHARED_GROUP.get(stem, stem)
+        item.add_marker(pytest.mark.xdist_group(group[item]))
+    order = {item: i for i, item in enumerate(items)}
+    items.sort(key=lambda item: (-_GROUP_COST.get(group[item], 0), order[item]))
