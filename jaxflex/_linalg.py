@@ -97,6 +97,48 @@ def cholesky_solve(M, b):
     return cholesky_substitute(cholesky_factor(M), b)
 
 
+def _eliminate(Ab, n):
+    """Gauss elimination with partial pivoting on the first ``n`` columns of ``Ab``.
+
+    ``Ab`` is ``A`` (n, n) or an augmented ``[A | B]`` (n, n + k); the extra columns
+    are carried through the row swaps and eliminations. Unrolled over the static ``n``.
+
+    Returns:
+        ``(Ab, steps, det)``: the eliminated matrix (upper triangular in its first ``n``
+        columns), per column ``j`` the one-hot mask of the pivot row swapped into row
+        ``j`` and the elimination factors, and ``det A`` (pivots and swaps).
+    """
+    rows = jnp.arange(n)
+    det = jnp.ones((), Ab.dtype)
+    steps = []
+    for j in range(n):
+        below = jnp.where(rows >= j, jnp.abs(Ab[:, j]), -1.0)
+        piv = jnp.argmax(below)
+        # Swap rows j and piv with one-hot masks (elementwise, no gather).
+        at_piv = rows == piv
+        row_piv = jnp.sum(jnp.where(at_piv[:, None], Ab, 0.0), axis=0)
+        Ab = jnp.where((rows == j)[:, None], row_piv[None, :],
+                       jnp.where(at_piv[:, None], Ab[j][None, :], Ab))
+        pivot = Ab[j, j]
+        det = det * jnp.where(piv == j, pivot, -pivot)
+        factors = jnp.where(rows > j, Ab[:, j] / pivot, 0.0)
+        Ab = Ab - factors[:, None] * Ab[j][None, :]
+        steps.append((at_piv, factors))
+    return Ab, steps, det
+
+
+def _back_substitute(U, c):
+    """Solve ``U x = c`` for the upper-triangular part of ``U`` (n, ≥ n), ``c`` (n,)."""
+    n = c.shape[0]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = c[i]
+        for k in range(i + 1, n):
+            s = s - U[i, k] * x[k]
+        x[i] = s / U[i, i]
+    return jnp.stack(x)
+
+
 def gauss_factor(A):
     """Gauss elimination with partial pivoting of ``A`` (n, n), unrolled.
 
@@ -106,25 +148,7 @@ def gauss_factor(A):
         ``det A`` (from the pivots and the swaps). :func:`gauss_substitute` applies
         them to any right-hand side.
     """
-    n = A.shape[-1]
-    rows = jnp.arange(n)
-    U = A
-    det = jnp.ones((), A.dtype)
-    steps = []
-    for j in range(n):
-        below = jnp.where(rows >= j, jnp.abs(U[:, j]), -1.0)
-        piv = jnp.argmax(below)
-        # Swap rows j and piv with one-hot masks (elementwise, no gather).
-        at_piv = rows == piv
-        row_piv = jnp.sum(jnp.where(at_piv[:, None], U, 0.0), axis=0)
-        U = jnp.where((rows == j)[:, None], row_piv[None, :],
-                      jnp.where(at_piv[:, None], U[j][None, :], U))
-        pivot = U[j, j]
-        det = det * jnp.where(piv == j, pivot, -pivot)
-        factors = jnp.where(rows > j, U[:, j] / pivot, 0.0)
-        U = U - factors[:, None] * U[j][None, :]
-        steps.append((at_piv, factors))
-    return U, steps, det
+    return _eliminate(A, A.shape[-1])
 
 
 def gauss_substitute(U, steps, b):
@@ -133,19 +157,12 @@ def gauss_substitute(U, steps, b):
     Linear in ``b``: the row swaps and eliminations recorded for ``A``, then back
     substitution with ``U``.
     """
-    n = U.shape[-1]
-    rows = jnp.arange(n)
+    rows = jnp.arange(U.shape[-1])
     for j, (at_piv, factors) in enumerate(steps):
         b_piv = jnp.sum(jnp.where(at_piv, b, 0.0))
         b = jnp.where(rows == j, b_piv, jnp.where(at_piv, b[j], b))
         b = b - factors * b[j]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = b[i]
-        for k in range(i + 1, n):
-            s = s - U[i, k] * x[k]
-        x[i] = s / U[i, i]
-    return jnp.stack(x)
+    return _back_substitute(U, b)
 
 
 def gauss_solve(A, b):
@@ -154,7 +171,7 @@ def gauss_solve(A, b):
     The elimination runs on the augmented matrix ``[A | b]``: under ``vmap`` on the
     CPU this is twice as fast as :func:`gauss_factor` then :func:`gauss_substitute`
     (the closed loop's inverse phase at B = 256: 9.3 against 19.6 µs per state, same
-    process), which record the steps to replay them on a second right-hand side.
+    process), which replay the recorded steps on a second right-hand side.
 
     Returns:
         ``(x, det)``: the solution (n,) and ``det A`` (from the pivots and the row
@@ -163,28 +180,8 @@ def gauss_solve(A, b):
         (test it with ``~(|det| > tol)``).
     """
     n = A.shape[-1]
-    rows = jnp.arange(n)
-    Ab = jnp.concatenate([A, b[:, None]], axis=1)
-    det = jnp.ones((), A.dtype)
-    for j in range(n):
-        below = jnp.where(rows >= j, jnp.abs(Ab[:, j]), -1.0)
-        piv = jnp.argmax(below)
-        # Swap rows j and piv with one-hot masks (elementwise, no gather).
-        at_piv = (rows == piv)[:, None]
-        row_piv = jnp.sum(jnp.where(at_piv, Ab, 0.0), axis=0)
-        Ab = jnp.where((rows == j)[:, None], row_piv[None, :],
-                       jnp.where(at_piv, Ab[j][None, :], Ab))
-        pivot = Ab[j, j]
-        det = det * jnp.where(piv == j, pivot, -pivot)
-        factors = jnp.where(rows > j, Ab[:, j] / pivot, 0.0)
-        Ab = Ab - factors[:, None] * Ab[j][None, :]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = Ab[i, n]
-        for k in range(i + 1, n):
-            s = s - Ab[i, k] * x[k]
-        x[i] = s / Ab[i, i]
-    return jnp.stack(x), det
+    Ab, _, det = _eliminate(jnp.concatenate([A, b[:, None]], axis=1), n)
+    return _back_substitute(Ab, Ab[:, n]), det
 
 
 # ------------------------------------------------------------ differentiable solves
