@@ -77,6 +77,7 @@ from ._controllers import STABILIZERS as STABILIZERS
 from ._controllers import AbstractController as AbstractController
 from ._controllers import OpenLoop as OpenLoop
 from ._controllers import PaperController as PaperController
+from ._controllers import Prepared as Prepared
 from ._controllers import closed_loop_eigenvalues as closed_loop_eigenvalues
 from ._controllers import paper_composite_weights as paper_composite_weights
 from ._controllers import paper_controller as paper_controller

@@ -166,9 +166,12 @@ def closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared):
 class Prepared(AbstractController):
     """``inner`` with its :meth:`~AbstractController.prepare` result computed beforehand.
 
-    ``monte_carlo`` solves each sample's LQR in one single-device program and
-    simulates the samples in another, spread over the devices: the gains travel as
-    ``prepared`` (internal).
+    ``Prepared(c, c.prepare(robot, maneuver))`` simulates exactly like ``c``. It lets a
+    batch solve its per-sample LQR gains one sample at a time (``jax.lax.map``) and
+    vmap only the simulation: a vmapped LQR makes batched LAPACK calls, which jaxlib
+    0.10 can deadlock on a small CPU (see ``jaxflex/_linalg.py``). ``monte_carlo``,
+    ``simulate_batch`` and the tuner's batches do this; the gains are differentiable
+    leaves like any other.
     """
 
     inner: AbstractController

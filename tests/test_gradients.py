@@ -184,3 +184,22 @@ def test_terms_from_the_weight_gradient_sum_to_the_loss(closed_loop):
     terms = tn.terms_from_weight_gradient(weights, gw)
     assert all(float(v) > 0 for v in terms.values()), terms
     np.testing.assert_allclose(sum(float(v) for v in terms.values()), float(loss), rtol=1e-12)
+
+
+def test_batch_loss_is_the_mean_of_self_contained_single_losses(closed_loop):
+    """A batch solves its LQR gains one sample at a time and passes them in
+    (``jaxflex.Prepared``); each sample alone, solving its own gains inside
+    ``closed_loop_loss``, gives the same loss, and the batch loss is their mean."""
+    robot, maneuver, weights = tiny_problem()
+    params, _, loss0, _ = closed_loop("composite")
+    batch = make_batch(robot, BATCH_COMPOSITE)
+
+    @jax.jit
+    def single(p, sample):
+        r, m = tn.perturb(robot, maneuver, sample)
+        return tn.closed_loop_loss(p, r, m, weights, "composite", OPTIONS)[0]
+
+    losses = [float(single(params, jax.tree.map(lambda x, i=i: x[i], batch)))
+              for i in range(BATCH_COMPOSITE)]
+    assert losses[0] != losses[1]  # the perturbed sample is a different problem
+    np.testing.assert_allclose(np.mean(losses), loss0, rtol=1e-9)

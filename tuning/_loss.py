@@ -311,7 +311,7 @@ def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions
 
 
 def closed_loop_loss(params, robot: jf.Robot, maneuver: jf.Maneuver, weights: LossWeights,
-                     stabilizer: str, options: SimOptions = SimOptions()):
+                     stabilizer: str, options: SimOptions = SimOptions(), prepared=None):
     """The loss of one maneuver under the controller that ``params`` describes.
 
     Pure and single-sample: ``jax.vmap`` it over maneuvers and robots, ``jax.grad`` it
@@ -325,6 +325,10 @@ def closed_loop_loss(params, robot: jf.Robot, maneuver: jf.Maneuver, weights: Lo
         stabilizer: ``"composite"``, ``"decoupled"`` or ``"velocity"``; must be the
             stabilizer of ``params``.
         options: how the simulation is run (:class:`SimOptions`).
+        prepared: the controller's gains computed beforehand, i.e.
+            ``params.to_controller(robot).prepare(robot, maneuver)`` (default: computed
+            here). :func:`tuning.batch_loss` solves them one sample at a time and
+            passes them in, so that no LQR is vmapped.
 
     Returns:
         ``(loss, terms)``: the scalar loss (NaN if the simulation failed) and a dict
@@ -342,6 +346,8 @@ def closed_loop_loss(params, robot: jf.Robot, maneuver: jf.Maneuver, weights: Lo
             f"{params.stabilizer!r}"
         )
     controller = params.to_controller(robot)
+    if prepared is not None:
+        controller = jf.Prepared(controller, prepared)
     traj, loss, terminal = simulate_with_loss(controller, robot, maneuver, weights, options)
     terms = {
         "running": traj.cost,

@@ -183,9 +183,13 @@ def batch_loss(params_and_weights, batch: Batch, robot: jf.Robot, maneuver: jf.M
     """
     params, weights = params_and_weights
 
-    def one(sample):
+    def one(sample, prepared=None):
         r, m = perturb(robot, maneuver, sample)
-        return closed_loop_loss(params, r, m, weights, params.stabilizer, options)
+        return closed_loop_loss(params, r, m, weights, params.stabilizer, options, prepared)
+
+    def gains(sample):
+        r, m = perturb(robot, maneuver, sample)
+        return params.to_controller(r).prepare(r, m)
 
     if jax.tree.leaves(batch)[0].shape[0] == 1:
         # One sample (the nominal maneuver): no vmap. A vmapped adaptive solve carries
@@ -194,7 +198,10 @@ def batch_loss(params_and_weights, batch: Batch, robot: jf.Robot, maneuver: jf.M
         losses, terms = jax.tree.map(lambda x: x[None],
                                      one(jax.tree.map(lambda x: x[0], batch)))
     else:
-        losses, terms = jax.vmap(one)(batch)
+        # The LQR gains one sample at a time, then the vmapped simulations: a vmapped
+        # LQR makes batched LAPACK calls, which jaxlib 0.10 can deadlock on a small
+        # CPU (jaxflex/_linalg.py). lax.map is differentiated like any scan.
+        losses, terms = jax.vmap(one)(batch, jax.lax.map(gains, batch))
     aux = {"losses": losses, "peak_u": terms["peak_u"], "status": terms["status"]}
     return jnp.mean(losses), aux
 
@@ -258,10 +265,10 @@ class TuneConfig:
         t_switch: initial switching time, s (the paper: 5 s).
         t_bounds: the interval ``(t_lo, t_hi)`` of the switching time, s; default
             ``(0.05, 0.95) * t_final``.
-        batch_size: samples per step (1 = the nominal maneuver only). A batch > 1 is
-            ``jax.vmap``-ed, the LQR included. Known limit: jaxlib 0.10's batched
-            LAPACK can deadlock on a small CPU. It was seen with 1024 vmapped LQRs
-            on 2 cores (jaxflex/_linalg.py); the tests run batches of 2.
+        batch_size: samples per step (1 = the nominal maneuver only). A batch > 1
+            solves its LQR gains one sample at a time (``jax.lax.map``) and
+            ``jax.vmap``-s the simulations (no batched LAPACK call, which jaxlib 0.10
+            can deadlock on a small CPU: jaxflex/_linalg.py).
         uncertainty: how samples 1..B-1 are perturbed (:class:`Uncertainty`).
         seed: seed of the batch sampling.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
