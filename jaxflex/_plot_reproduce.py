@@ -229,50 +229,6 @@ def plot_tip_deflections(
     return fig
 
 
-def _nice_factor(x: float) -> float:
-    """The largest of 1, 2, 5 x 10^k not above ``x`` (and at least 1)."""
-    if not np.isfinite(x) or x <= 1.0:
-        return 1.0
-    e = math.floor(math.log10(x))
-    for m in (5.0, 2.0, 1.0):
-        if m * 10**e <= x:
-            return m * 10**e
-    return 10.0**e
-
-
-def _magnified_chain(robot, z, points, magnification):
-    """Link polylines with deflections magnified about each link's rigid chord.
-
-    ``points`` are the true deformed points ``b_i + xi e_i + w_i(xi) n_i`` (from
-    :func:`jaxflex.arm_points`); each link is redrawn as ``b_i' + xi e_i + k w_i n_i``
-    where ``b_1' = b_1`` (the shoulder) and ``b_{i+1}'`` is the drawn tip of link i,
-    so the drawing stays a connected chain.
-    """
-    N, k = points.shape[0], points.shape[1]
-    lengths = _np(robot.link_length)
-    out = np.empty_like(points)
-    root = points[0, 0]
-    for i in range(N):
-        th = z[3 + i]
-        e = np.array([math.cos(th), math.sin(th)])
-        xi = np.linspace(0.0, 1.0, k) * lengths[i]
-        chord = points[i, 0] + xi[:, None] * e
-        deflection = points[i] - chord  # w_i(xi) n_i
-        out[i] = root + xi[:, None] * e + magnification * deflection
-        root = out[i, -1]
-    return out
-
-
-def _max_deflection(points, z) -> float:
-    worst = 0.0
-    for i in range(points.shape[0]):
-        th = z[3 + i]
-        nrm = np.array([-math.sin(th), math.cos(th)])
-        w = (points[i] - points[i, 0]) @ nrm
-        worst = max(worst, float(np.abs(w).max()))
-    return worst
-
-
 def plot_snapshots(
     robot,
     traj,
@@ -311,7 +267,7 @@ def plot_snapshots(
     """
     from matplotlib.patches import Polygon
 
-    from ._mechanics import arm_points
+    from ._geometry import nice_factor, robot_geometry
 
     _check_traj(traj)
     ts, Z = _np(traj.ts), _np(traj.z)
@@ -331,14 +287,13 @@ def plot_snapshots(
             f"[{ts[0]}, {ts[-1]}] s"
         )
     idx = [int(np.argmin(np.abs(ts - t))) for t in times]
-    n_pts = 25
-    pts = [np.asarray(arm_points(robot, Z[j], n_pts), dtype=float) for j in idx]
     if magnification is None:
-        worst = max(_max_deflection(P, Z[j]) for P, j in zip(pts, idx))
+        worst = float(np.max(robot_geometry(robot, Z[idx], 1.0)[2]))
         target = 0.25 * float(np.min(_np(robot.link_length)))
-        magnification = _nice_factor(target / worst) if worst > 0 else 1.0
+        magnification = nice_factor(target / worst) if worst > 0 else 1.0
     if not (np.isfinite(magnification) and magnification >= 1.0):
         raise ValueError(f"magnification = {magnification!r}; expected a number >= 1")
+    rects, chains, _ = robot_geometry(robot, Z[idx], magnification)
 
     if ax is None:
         fig = _pyplot().figure(figsize=figsize or (6.4, 6.0), layout="constrained")
@@ -348,17 +303,11 @@ def plot_snapshots(
     import matplotlib as mpl
 
     cmap = mpl.colormaps["viridis"]
-    a, b = _np(robot.platform_size)
-    corners = np.array([[a, b], [-a, b], [-a, -b], [a, -b]])
     if path:
         ax.plot(Z[:, 0], Z[:, 1], color="0.7", lw=0.8, ls="--", zorder=0)
-    for n, (j, P) in enumerate(zip(idx, pts)):
+    for n, (j, rect, chain) in enumerate(zip(idx, rects, chains)):
         color = cmap(n / max(len(idx) - 1, 1))
-        z = Z[j]
-        c, s = math.cos(z[2]), math.sin(z[2])
-        rect = corners @ np.array([[c, s], [-s, c]]) + z[:2]
         ax.add_patch(Polygon(rect, closed=True, fill=False, ec=color, lw=1.3))
-        chain = _magnified_chain(robot, z, P, magnification)
         for i in range(chain.shape[0]):
             ax.plot(chain[i, :, 0], chain[i, :, 1], color=color, lw=1.8,
                     label=f"t = {ts[j]:.2f} s" if i == 0 else None)

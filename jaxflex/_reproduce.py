@@ -388,8 +388,8 @@ def _write_figures(path: Path, robot, trajs, summary, progress=False) -> list[st
     import matplotlib.pyplot as plt
     from tqdm.auto import tqdm
 
+    from ._geometry import nice_factor
     from ._plot_reproduce import (
-        _nice_factor,
         plot_eigenvalues,
         plot_inputs,
         plot_outputs,
@@ -410,7 +410,7 @@ def _write_figures(path: Path, robot, trajs, summary, progress=False) -> list[st
 
     def factor(key):  # one magnification for all experiments: drawings compare
         peak = max(max(e[key].values()) for e in exps)
-        return _nice_factor(quarter / peak) if peak > 0 else 1.0
+        return nice_factor(quarter / peak) if peak > 0 else 1.0
 
     k_during = factor("peak_tip_deflection_m")
     k_after = factor("peak_tip_deflection_after_switch_m")

@@ -93,6 +93,25 @@ def test_geometry_is_arm_points_at_true_scale(robot):
         5 * (links[0, 0, -1] - links[0, 0, 0]) @ nrm, rel=1e-12)
 
 
+def test_snapshot_figure_draws_arm_points_and_picks_the_same_factor(robot):
+    """The snapshot figure and the animation share one geometry: at ``magnification=1``
+    its link lines are :func:`jaxflex.arm_points`, and its automatic factor is the
+    animation's (a quarter link over the largest deflection: x20 here)."""
+    traj = synthetic(robot)
+    times = [0.4, 0.7]
+    fig = jf.plot.plot_snapshots(robot, traj, times=times, magnification=1.0, path=False)
+    links = [ln.get_xydata() for ln in fig.axes[0].lines if len(ln.get_xydata()) == 25]
+    want = [np.asarray(jf.arm_points(robot, traj.z[int(round(t / 0.1))], 25))[i]
+            for t in times for i in range(robot.n_links)]
+    assert len(links) == len(want)
+    for got, ref in zip(links, want):
+        np.testing.assert_allclose(got, ref, atol=1e-12)
+    plt.close(fig)
+    fig = jf.plot.plot_snapshots(robot, traj)
+    assert "magnified x20" in _texts(fig)
+    plt.close(fig)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
