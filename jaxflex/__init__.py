@@ -27,36 +27,12 @@ if "numpy" not in _sys.modules:
     _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
-def _prefer_sequential_cpu_schedule():
-    """Ask XLA:CPU for its plain (not concurrency-optimized) schedule, unless told otherwise.
+# XLA:CPU settings measured on the paper robot (jaxflex/_xla.py): the plain scheduler
+# for every program, here, before JAX starts its CPU backend; and the classic code
+# generator for the forward simulation programs, as their compiler option.
+from . import _xla  # noqa: E402
 
-    The closed loop's right-hand side is some hundred tiny kernels per evaluation.
-    XLA:CPU's default "concurrency optimized" scheduler orders them to run side by
-    side, which for kernels this small costs more in synchronization than it gains:
-    with ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the paper maneuver
-    ran in 0.36 s instead of 0.54 s on a 2-core CPU (benchmarks/RESULTS.md). XLA
-    reads ``XLA_FLAGS`` when its CPU backend starts, so this only takes effect if
-    jaxflex is imported before JAX computes anything. A user's own setting of the
-    flag wins, and ``JAXFLEX_XLA_FLAGS=0`` leaves ``XLA_FLAGS`` alone. jaxlib builds older than 0.5
-    may not know the flag (XLA aborts on unknown flags), so it is not set there.
-    """
-    if _os.environ.get("JAXFLEX_XLA_FLAGS", "1") == "0":
-        return
-    flags = _os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_enable_concurrency_optimized_scheduler" in flags:
-        return
-    try:
-        major, minor = (int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
-    except (importlib.metadata.PackageNotFoundError, ValueError):
-        return
-    if (major, minor) < (0, 5):
-        return
-    _os.environ["XLA_FLAGS"] = (
-        flags + " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-    ).strip()
-
-
-_prefer_sequential_cpu_schedule()
+_xla.set_cpu_flags()
 
 import jax as _jax  # noqa: E402
 

@@ -91,6 +91,7 @@ from ._maneuver import Maneuver
 from ._metrics import Metrics, metric_names, trajectory_metrics
 from ._robot import Robot, validate_robot
 from ._simulate import DEFAULT_MAX_STEPS, Status, simulate, status_message
+from ._xla import FORWARD_COMPILER_OPTIONS
 
 __all__ = [
     "AbstractScatter",
@@ -484,7 +485,7 @@ def _make_prepare_fn(static):
     def draw(indices, seed, params):
         return jax.lax.map(lambda i: one(i, seed, params), indices)
 
-    return jax.jit(draw)
+    return jax.jit(draw, compiler_options=FORWARD_COMPILER_OPTIONS)
 
 
 def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
@@ -512,7 +513,7 @@ def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
         out_specs=PartitionSpec(_BATCH),
         check_vma=False,
     )
-    return jax.jit(sharded)
+    return jax.jit(sharded, compiler_options=FORWARD_COMPILER_OPTIONS)
 
 
 def monte_carlo(

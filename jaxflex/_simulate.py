@@ -14,6 +14,7 @@ keeps every shape static when ``t_s`` is a traced (tuned) value.
 from __future__ import annotations
 
 import enum
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -30,6 +31,7 @@ from ._linalg import gauss_factor
 from ._maneuver import Maneuver, reference
 from ._mechanics import _tip_deflections
 from ._robot import Robot, validate_robot
+from ._xla import FORWARD_COMPILER_OPTIONS
 
 __all__ = [
     "SimulationError",
@@ -262,7 +264,8 @@ def _simulate(
     )
 
 
-_simulate_jit = eqx.filter_jit(_simulate)
+# A forward program: XLA:CPU's classic code generator compiles it faster (_xla.py).
+_simulate_jit = eqx.filter_jit(_simulate, compiler_options=FORWARD_COMPILER_OPTIONS)
 
 
 def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol, dt0,
@@ -424,7 +427,7 @@ def simulate_batch(
     )
 
 
-@eqx.filter_jit
+@functools.partial(eqx.filter_jit, compiler_options=FORWARD_COMPILER_OPTIONS)
 def _batch_jit(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
                adjoint, running_cost, robot_axis, controller_axis):
     def index(tree, axis, i):

@@ -110,3 +110,36 @@ def test_maneuver_of_the_wrong_size(setup):
         jf.simulate(robot, wrong, ctrl, T_FINAL)
     with pytest.raises(ValueError, match="z0"):
         jf.simulate(robot, (np.zeros(3), np.zeros(3)), ctrl, T_FINAL)
+
+
+def test_import_sets_the_xla_settings_unless_told_otherwise():
+    """``import jaxflex`` adds its XLA:CPU flag and picks the forward programs' compiler
+    options for a jaxlib it knows them in; a user's own setting of a flag wins, and
+    JAXFLEX_XLA_FLAGS=0 leaves everything at XLA's defaults."""
+    import os
+    import subprocess
+    import sys
+
+    from jaxflex import _xla
+
+    probe = ("import os, jaxflex; from jaxflex import _xla; "
+             "print(os.environ.get('XLA_FLAGS', '<unset>'), '|', _xla.FORWARD_COMPILER_OPTIONS)")
+
+    def after_import(**env):
+        base = {k: v for k, v in os.environ.items()
+                if k not in ("XLA_FLAGS", "JAXFLEX_XLA_FLAGS")}
+        out = subprocess.run([sys.executable, "-c", probe], env={**base, **env},
+                             capture_output=True, text=True, check=True)
+        flags, options = out.stdout.strip().splitlines()[-1].split(" | ")
+        return flags.split(), options
+
+    # The classic code generator was verified on jaxlib 0.10 only; elsewhere it is off.
+    classic = ("{'xla_cpu_use_fusion_emitters': False}"
+               if (0, 10) <= _xla.jaxlib_version() < (0, 11) else "None")
+    scheduler = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    assert after_import() == ([scheduler], classic)
+    mine = "--xla_cpu_use_fusion_emitters=true"
+    assert after_import(XLA_FLAGS=mine) == ([mine, scheduler], "None")
+    assert after_import(XLA_FLAGS="--xla_cpu_enable_concurrency_optimized_scheduler=true") == (
+        ["--xla_cpu_enable_concurrency_optimized_scheduler=true"], classic)
+    assert after_import(JAXFLEX_XLA_FLAGS="0") == (["<unset>"], "None")

@@ -1,0 +1,62 @@
+"""XLA:CPU settings of jaxflex's programs. No JAX import: ``__init__`` runs this first.
+
+Two settings, both measured on the paper robot (benchmarks/RESULTS.md, sessions 3
+and 5), both switched off with ``JAXFLEX_XLA_FLAGS=0``, and neither applied where the
+user's own ``XLA_FLAGS`` names the flag:
+
+* **the plain scheduler**, for every program (``XLA_FLAGS``, set at import):
+  ``--xla_cpu_enable_concurrency_optimized_scheduler=false``. The right-hand side is
+  about a hundred tiny kernels, and running them side by side costs more in
+  synchronization than it gains: the paper maneuver in 0.36 s instead of 0.54 s.
+* **the classic elemental code generator**, for the forward simulation programs only
+  (``simulate``, ``simulate_batch``, ``monte_carlo``), as a per-program compiler
+  option: ``xla_cpu_use_fusion_emitters = False`` instead of XLA:CPU's MLIR fusion
+  emitters. ``simulate``'s XLA compile takes 10-11 s instead of 19 s (13 vs 23 s CPU)
+  and monte_carlo's 31-40 s CPU instead of 45-47, with the same run time and the same
+  results to the last digit. It is not set for gradient programs (the tuner's): there
+  the classic generator compiled no faster and made a gradient step 20-60% slower
+  (1.21-1.24 s against 0.75-1.01 s). Verified on jaxlib 0.10 only, so set only there:
+  XLA rejects an option it does not know.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+
+#: ``(flag, value, lo, hi)``: added to ``XLA_FLAGS`` for jaxlib versions in [lo, hi).
+CPU_FLAGS = (("xla_cpu_enable_concurrency_optimized_scheduler", "false", (0, 5), (99, 0)),)
+
+#: ``(option, value, lo, hi)``: compiler options of the forward simulation programs.
+_FORWARD_OPTIONS = (("xla_cpu_use_fusion_emitters", False, (0, 10), (0, 11)),)
+
+
+def jaxlib_version() -> tuple[int, int] | None:
+    try:
+        return tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return None
+
+
+def _applicable(table):
+    if os.environ.get("JAXFLEX_XLA_FLAGS", "1") == "0":
+        return []
+    version = jaxlib_version()
+    if version is None:
+        return []
+    user = os.environ.get("XLA_FLAGS", "")
+    return [(name, value) for name, value, lo, hi in table
+            if name not in user and lo <= version < hi]
+
+
+def set_cpu_flags() -> None:
+    """Add :data:`CPU_FLAGS` to ``XLA_FLAGS``. XLA reads it when its CPU backend starts,
+    so this only takes effect if jaxflex is imported before JAX computes anything."""
+    added = [f"--{name}={value}" for name, value in _applicable(CPU_FLAGS)]
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *added]).strip()
+
+
+#: The compiler options of the forward simulation programs (``None``: XLA's defaults);
+#: pass as ``jax.jit(..., compiler_options=FORWARD_COMPILER_OPTIONS)``.
+FORWARD_COMPILER_OPTIONS = dict(_applicable(_FORWARD_OPTIONS)) or None
