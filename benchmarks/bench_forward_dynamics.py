@@ -231,7 +231,7 @@ def section3(args, out):
     import diffrax
 
     import jaxflex as jf
-    from jaxflex._simulate import _simulate_jit
+    from jaxflex._simulate import _simulate_top  # what a top-level simulate() compiles
 
     robot, maneuver = jf.Robot.paper(), jf.Maneuver.paper()
     for stab in args.stabilizers:
@@ -242,7 +242,7 @@ def section3(args, out):
         sim_args = (robot, maneuver, ctrl, 20.0, ts, diffrax.Tsit5(), 1e-6, 1e-9, None,
                     100_000, diffrax.RecursiveCheckpointAdjoint(), None)
         with Timer() as tl:
-            lowered = _simulate_jit.lower(*sim_args)
+            lowered = _simulate_top.lower(*sim_args)
         with Timer() as tc:
             lowered.compile()
         rec = {"section": 3, "stabilizer": stab, "lower_wall": tl.wall, "lower_cpu": tl.cpu,

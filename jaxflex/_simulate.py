@@ -14,7 +14,6 @@ keeps every shape static when ``t_s`` is a traced (tuned) value.
 from __future__ import annotations
 
 import enum
-import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -31,7 +30,7 @@ from ._linalg import gauss_factor
 from ._maneuver import Maneuver, reference
 from ._mechanics import _tip_deflections
 from ._robot import Robot, validate_robot
-from ._xla import FORWARD_COMPILER_OPTIONS
+from ._xla import FORWARD_COMPILER_OPTIONS, at_top_level
 
 __all__ = [
     "SimulationError",
@@ -264,8 +263,10 @@ def _simulate(
     )
 
 
-# A forward program: XLA:CPU's classic code generator compiles it faster (_xla.py).
-_simulate_jit = eqx.filter_jit(_simulate, compiler_options=FORWARD_COMPILER_OPTIONS)
+_simulate_jit = eqx.filter_jit(_simulate)
+# Called at top level, a forward program compiles with XLA:CPU's classic code
+# generator (faster, jaxflex/_xla.py); nested in a caller's trace it takes the caller's.
+_simulate_top = eqx.filter_jit(_simulate, compiler_options=FORWARD_COMPILER_OPTIONS)
 
 
 def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol, dt0,
@@ -370,7 +371,7 @@ def simulate(
     )
     solver = diffrax.Tsit5() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    traj = _simulate_jit(
+    traj = (_simulate_top if at_top_level() else _simulate_jit)(
         robot, maneuver, controller, t_final, ts, solver, rtol, atol, dt, int(max_steps),
         adjoint, running_cost,
     )
@@ -420,15 +421,14 @@ def simulate_batch(
         controller = sample_ctrl  # (a plain function is wrapped as OpenLoop)
     solver = kwargs.get("solver") or diffrax.Tsit5()
     adjoint = kwargs.get("adjoint") or diffrax.RecursiveCheckpointAdjoint()
-    return _batch_jit(
+    return (_batch_top if at_top_level() else _batch_jit)(
         robot, maneuvers, controller, t_final, ts, solver, kwargs.get("rtol", 1e-7),
         kwargs.get("atol", 1e-9), kwargs.get("dt"), int(kwargs.get("max_steps", DEFAULT_MAX_STEPS)),
         adjoint, kwargs.get("running_cost"), robot_axis, controller_axis,
     )
 
 
-@functools.partial(eqx.filter_jit, compiler_options=FORWARD_COMPILER_OPTIONS)
-def _batch_jit(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
+def _batch(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
                adjoint, running_cost, robot_axis, controller_axis):
     def index(tree, axis, i):
         if axis is None:
@@ -451,3 +451,7 @@ def _batch_jit(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt
     return eqx.filter_vmap(one, in_axes=(robot_axis, 0, controller_axis, 0))(
         robot, maneuvers, controller, prepared
     )
+
+
+_batch_jit = eqx.filter_jit(_batch)
+_batch_top = eqx.filter_jit(_batch, compiler_options=FORWARD_COMPILER_OPTIONS)  # see _simulate_top

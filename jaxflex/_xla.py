@@ -60,3 +60,20 @@ def set_cpu_flags() -> None:
 #: The compiler options of the forward simulation programs (``None``: XLA's defaults);
 #: pass as ``jax.jit(..., compiler_options=FORWARD_COMPILER_OPTIONS)``.
 FORWARD_COMPILER_OPTIONS = dict(_applicable(_FORWARD_OPTIONS)) or None
+
+
+def at_top_level() -> bool:
+    """Whether JAX is tracing nothing now: JAX accepts ``compiler_options`` only on a
+    top-level ``jit``, so a forward program called inside a user's ``jit``, ``vmap`` or
+    ``grad`` (or inside monte_carlo's own program) takes its caller's options.
+
+    JAX has no public test for this; its internal one exists in the jaxlib versions
+    :data:`FORWARD_COMPILER_OPTIONS` is set for, and without it no option is used.
+    """
+    if FORWARD_COMPILER_OPTIONS is None:
+        return False
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:
+        return False
+    return bool(trace_state_clean())

@@ -282,6 +282,7 @@ def no_integration(monkeypatch):
         raise AssertionError("integration started before the input was rejected")
 
     monkeypatch.setattr(_sim, "_simulate_jit", boom)
+    monkeypatch.setattr(_sim, "_simulate_top", boom)
 
 
 @pytest.mark.parametrize(
