@@ -25,6 +25,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -169,19 +170,24 @@ def build_batched(robot, maneuver, controller, solver_name, batch, *, mode="vmap
         r, c = eqx.combine(params, static)
         return jf.simulate(r, man, c, t_final, throw=False, **kw)
 
+    # The library's options for its forward programs (jaxflex/_xla.py), as a top-level
+    # simulate() or monte_carlo gets them.
+    from jaxflex._xla import FORWARD_COMPILER_OPTIONS
+
+    jit = functools.partial(jax.jit, compiler_options=FORWARD_COMPILER_OPTIONS)
     if batch == 1:
-        fn = jax.jit(lambda man, params: jax.tree.map(lambda x: x[None], one(man, params)))
+        fn = jit(lambda man, params: jax.tree.map(lambda x: x[None], one(man, params)))
         man_in = maneuver
     else:
         man_in = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), maneuver)
         if mode == "vmap":
-            fn = jax.jit(jax.vmap(one, in_axes=(0, None)))
+            fn = jit(jax.vmap(one, in_axes=(0, None)))
         elif mode == "map":  # sequential over the batch: no masking, no slowest-sample wait
-            fn = jax.jit(lambda man, params: jax.lax.map(lambda m: one(m, params), man))
+            fn = jit(lambda man, params: jax.lax.map(lambda m: one(m, params), man))
         elif mode.startswith("map"):  # "map16": lax.map over vmapped groups of 16
             k = int(mode[3:])
-            fn = jax.jit(lambda man, params: jax.lax.map(lambda m: one(m, params), man,
-                                                         batch_size=k))
+            fn = jit(lambda man, params: jax.lax.map(lambda m: one(m, params), man,
+                                                     batch_size=k))
         else:
             raise ValueError(mode)
     with Timer() as t_lower, _patched_pid(pid):  # the trace happens here
