@@ -429,7 +429,7 @@ def simulate_batch(
 
 
 def _batch(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
-               adjoint, running_cost, robot_axis, controller_axis):
+           adjoint, running_cost, robot_axis, controller_axis):
     def index(tree, axis, i):
         if axis is None:
             return tree
