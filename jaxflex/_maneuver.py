@@ -12,7 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_finite, check_positive, check_shape
+from ._checks import check_finite, check_positive, check_shape, is_concrete
 from ._custom_types import Array, Float
 
 __all__ = ["Maneuver", "s_curve", "reference"]
@@ -23,7 +23,21 @@ def _f64(x):
 
 
 def s_curve(s):
-    """``(S, S', S'')`` of the quintic S-curve at normalized time ``s`` (clamped to [0, 1])."""
+    """``(S, S', S'')`` of the quintic S-curve at normalized time ``s`` (clamped to [0, 1]).
+
+    ``S(s) = 10 s³ - 15 s⁴ + 6 s⁵`` on ``[0, 1]``, 0 before and 1 after; the
+    derivatives are with respect to ``s`` (divide by ``tau``, ``tau²`` for time).
+
+    Raises:
+        ValueError: a concrete ``s`` is not a real number or not finite.
+    """
+    if is_concrete(s):
+        try:
+            arr = np.asarray(s, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"s = {s!r}; expected a real number or array "
+                             "(normalized time t / tau)") from None
+        check_finite("s", arr)
     inside = (s > 0.0) & (s < 1.0)
     sc = jnp.clip(s, 0.0, 1.0)
     S = sc**3 * (10.0 - 15.0 * sc + 6.0 * sc**2)

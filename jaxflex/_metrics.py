@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_shape
 from ._custom_types import Array, Float
 from ._maneuver import Maneuver
 from ._mechanics import energy, mass_matrix
@@ -96,6 +97,24 @@ def residual_energy(robot: Robot, z, zd) -> Float[Array, ""]:
     return V + 0.5 * qd @ M_qq @ qd
 
 
+def _check_metrics_input(robot, maneuver, traj) -> None:
+    for name, value, kind in (("robot", robot, Robot), ("maneuver", maneuver, Maneuver),
+                              ("traj", traj, Trajectory)):
+        if not isinstance(value, kind):
+            raise ValueError(f"{name} is a {type(value).__name__}; expected a "
+                             f"jaxflex.{kind.__name__}")
+    if np.ndim(traj.ts) != 1:
+        raise ValueError(
+            f"traj.ts has shape {np.shape(traj.ts)}; expected (T,): trajectory_metrics "
+            "takes one trajectory (jax.vmap it over a batch)"
+        )
+    T = np.shape(traj.ts)[0]
+    for name, width in (("z", robot.n), ("zd", robot.n), ("u", robot.m), ("y", robot.p),
+                        ("y_ref", robot.p), ("tip_deflection", robot.n_links)):
+        check_shape(f"traj.{name}", getattr(traj, name), (T, width))
+    maneuver.check(robot)
+
+
 def trajectory_metrics(robot: Robot, maneuver: Maneuver, traj: Trajectory) -> Metrics:
     """The :class:`Metrics` of one simulated maneuver (pure; ``jax.vmap`` it for a batch).
 
@@ -107,7 +126,12 @@ def trajectory_metrics(robot: Robot, maneuver: Maneuver, traj: Trajectory) -> Me
 
     Returns:
         A :class:`Metrics`; every entry NaN when ``traj.status`` is not OK.
+
+    Raises:
+        ValueError: an argument is not a Robot / Maneuver / Trajectory, ``traj`` is a
+            batch (``ts`` not 1-D), or a size does not fit ``robot``.
     """
+    _check_metrics_input(robot, maneuver, traj)
     err = jnp.abs(traj.y - traj.y_ref)
     u2 = jnp.sum(traj.u**2, axis=-1)
     out = Metrics(

@@ -27,16 +27,48 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import _show, check_finite, check_positive, is_concrete
+
 __all__ = ["cantilever_roots", "mode_shape", "mode_slope", "mode_curvature", "modal_integrals"]
 
 
-@functools.cache
+def _check_n_modes(n_modes) -> None:
+    if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or n_modes < 0:
+        raise ValueError(f"n_modes = {n_modes!r}; expected an integer >= 0")
+
+
+def _check_station(xi, length) -> None:
+    """``length`` a positive scalar, ``xi`` finite and on the link (concrete values only)."""
+    if np.ndim(length) != 0:
+        raise ValueError(f"length has shape {np.shape(length)}; expected a scalar (m)")
+    check_positive("length", length)
+    check_finite("xi", xi)
+    if not (is_concrete(xi) and is_concrete(length)):
+        return
+    x, ell = np.asarray(xi, dtype=np.float64), float(length)
+    slack = 1e-12 * ell  # rounding of a station computed as a fraction of the length
+    if x.size and not (x.min() >= -slack and x.max() <= ell + slack):
+        raise ValueError(
+            f"xi = {_show(x)} m is outside the link; expected 0 <= xi <= length = "
+            f"{_show(ell)} m"
+        )
+
+
 def cantilever_roots(n_modes: int) -> np.ndarray:
     """The first ``n_modes`` roots of ``cos(x) cosh(x) = -1`` (1.875104, 4.694091, ...).
 
     Solved by Newton's method on ``f(x) = cos x + 1 / cosh x`` (the same roots,
     without the exponential growth) from the asymptotic guess ``(j - 1/2) pi``.
+
+    Raises:
+        ValueError: ``n_modes`` is not an integer >= 0.
     """
+    _check_n_modes(n_modes)
+    return _cantilever_roots(int(n_modes))
+
+
+@functools.cache
+def _cantilever_roots(n_modes: int) -> np.ndarray:
     roots = []
     for j in range(1, n_modes + 1):
         x = (j - 0.5) * np.pi
@@ -91,21 +123,36 @@ def mode_shape(xi, length, n_modes: int):
 
     Returns:
         Array ``(..., n_modes)`` of ``Phi_j(xi)``.
+
+    Raises:
+        ValueError: ``n_modes`` is not an integer >= 0, ``length`` is not a positive
+            scalar, or a concrete ``xi`` is not finite or lies outside ``[0, length]``.
     """
+    _check_station(xi, length)
     lam = cantilever_roots(n_modes)
     s = jnp.asarray(xi)[..., None] / length
     return _shape_derivatives(s, lam, 0)
 
 
 def mode_slope(xi, length, n_modes: int):
-    """Slopes ``Phi_j'(xi) = dPhi_j/dxi``, 1/m; shape ``(..., n_modes)``."""
+    """Slopes ``Phi_j'(xi) = dPhi_j/dxi``, 1/m; shape ``(..., n_modes)``.
+
+    Raises:
+        ValueError: as :func:`mode_shape`.
+    """
+    _check_station(xi, length)
     lam = cantilever_roots(n_modes)
     s = jnp.asarray(xi)[..., None] / length
     return _shape_derivatives(s, lam, 1) * (lam / length)
 
 
 def mode_curvature(xi, length, n_modes: int):
-    """Curvatures ``Phi_j''(xi)``, 1/m²; shape ``(..., n_modes)``."""
+    """Curvatures ``Phi_j''(xi)``, 1/m²; shape ``(..., n_modes)``.
+
+    Raises:
+        ValueError: as :func:`mode_shape`.
+    """
+    _check_station(xi, length)
     lam = cantilever_roots(n_modes)
     s = jnp.asarray(xi)[..., None] / length
     return _shape_derivatives(s, lam, 2) * (lam / length) ** 2

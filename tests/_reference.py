@@ -59,6 +59,7 @@ class Params:
     payload_mass: float
     hub_mass: tuple  # (N,) point mass at the root of each link, kg
     actuators: tuple  # of Actuator
+    damping_ratio: tuple = ()  # (N,) modal damping ratio per link; () = undamped
 
     @property
     def n(self):
@@ -94,8 +95,12 @@ def make_params(
     payload_mass=0.2,
     hub_mass=0.0,
     actuators="default",
+    damping_ratio=0.0,
 ):
-    """Paper parameters (MODEL.md §5) by default; ``platform_inertia=None`` -> m0 (a²+b²)/3."""
+    """Any robot; MODEL.md §5's numbers by default (see :func:`paper_params`).
+
+    ``platform_inertia=None`` -> the uniform square platform of half-side 0.5 m,
+    m0 (a² + b²) / 3."""
     if platform_inertia is None:
         platform_inertia = platform_mass * (0.5**2 + 0.5**2) / 3.0
     lengths = _per_link(link_length, n_links)
@@ -113,7 +118,35 @@ def make_params(
         payload_mass=float(payload_mass),
         hub_mass=_per_link(hub_mass, n_links),
         actuators=tuple(actuators),
+        damping_ratio=_per_link(damping_ratio, n_links),
     )
+
+
+def paper_params(n_links=2, n_modes=2, EI=60.0, **overrides):
+    """The paper's robot, number by number from MODEL.md §5 (not from jaxflex).
+
+    Platform ``m0 = 10`` kg, a uniform rectangle of half-sides ``a = b = 0.5`` m, so
+    ``J0 = m0 (a² + b²) / 3 = 5/3`` kg m², shoulder at ``d = (a, 0)``; links ``l = 1``
+    m, ``m_i = 1`` kg; payload ``m_p = 0.2`` kg; two point torquers per link at
+    ``l/2`` and ``l``; no hubs, no damping. ``EI``: the printed 120 N m², or the
+    calibrated 60 that the project's ``Robot.paper()`` uses (README, "Stiffness").
+    """
+    a = b = 0.5
+    m0 = 10.0
+    numbers = dict(
+        platform_mass=m0,
+        platform_inertia=m0 * (a**2 + b**2) / 3.0,
+        shoulder=(a, 0.0),
+        link_mass=1.0,
+        link_length=1.0,
+        EI=EI,
+        payload_mass=0.2,
+        hub_mass=0.0,
+        actuators=default_actuators((1.0,) * n_links),  # point torquers at l/2 and l
+        damping_ratio=0.0,
+    )
+    numbers.update(overrides)
+    return make_params(n_links, n_modes, **numbers)
 
 
 def _get(obj, *names, default=None):
@@ -131,8 +164,10 @@ def from_robot(robot):
     acts = []
     if hasattr(robot, "actuator_link"):  # jaxflex.Robot stores the actuators field by field
         for k, link in enumerate(robot.actuator_link):
-            acts.append(Actuator(int(link), str(robot.actuator_kind[k]),
-                                 float(robot.actuator_start[k]), float(robot.actuator_end[k])))
+            kind = str(robot.actuator_kind[k])
+            # A point torquer has one station (``end``); its start is 0 here, unused.
+            start = float(robot.actuator_start[k]) if kind == "patch" else 0.0
+            acts.append(Actuator(int(link), kind, start, float(robot.actuator_end[k])))
     else:
         for a in _get(robot, "actuators", default=()) or ():
             acts.append(Actuator(int(a.link), str(a.kind), float(a.start), float(a.end)))
@@ -150,6 +185,7 @@ def from_robot(robot):
         payload_mass=float(np.asarray(_get(robot, "payload_mass", default=0.0))),
         hub_mass=_per_link(_get(robot, "hub_mass", default=0.0), n_links),
         actuators=tuple(acts),
+        damping_ratio=_per_link(_get(robot, "damping_ratio", default=0.0), n_links),
     )
 
 
@@ -458,9 +494,36 @@ def stiffness_embedded(p, n_modes):
     return np.asarray(stiffness_matrix(big))[np.ix_(idx, idx)]
 
 
+def modal_masses(p):
+    """(N n_e,) modal mass ``int_0^l rho_i Phi_j^2`` of each mode of each clamped link."""
+    out = []
+    for i in range(p.n_links):
+        xg, wg = _gauss(N_QUAD, p.link_length[i])
+        phi = np.asarray(_modes_at(p, i, xg))  # (n_e, G)
+        out.append(p.link_mass[i] / p.link_length[i] * (phi**2) @ wg)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def damping_matrix(p):
+    """Modal damping ``C``: ``2 zeta_i sqrt(k_j m_j)`` on each mode of link i (N s/m).
+
+    The classic viscous modal damping of a clamped-free link: ``k_j`` from the
+    Hessian of the quadrature potential energy, ``m_j`` the modal mass by quadrature.
+    """
+    r = 3 + p.n_links
+    C = np.zeros((p.n, p.n))
+    if not p.damping_ratio or not p.n_modes:
+        return C
+    k = np.diag(np.asarray(stiffness_matrix(p)))[r:]
+    zeta = np.repeat(np.asarray(p.damping_ratio), p.n_modes)
+    C[r:, r:] = np.diag(2.0 * zeta * np.sqrt(k * modal_masses(p)))
+    return C
+
+
 def forward_dynamics(p, z, zd, u):
     M, h, E = (np.asarray(a) for a in terms(p, z, zd))
-    rhs = E @ np.asarray(u) - h - np.asarray(stiffness_matrix(p)) @ np.asarray(z)
+    rhs = (E @ np.asarray(u) - h - np.asarray(stiffness_matrix(p)) @ np.asarray(z)
+           - damping_matrix(p) @ np.asarray(zd))
     return np.linalg.solve(M, rhs)
 
 

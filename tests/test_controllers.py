@@ -6,6 +6,9 @@ Claims checked, each against something independent of the controller code:
   the links visibly vibrate;
 - the decoupled LQR and the velocity feedback switched in at 5 s keep the tracking
   exact and damp the tip deflections by at least 10x within 10 s;
+- the closed loops (inverse control alone, decoupled, velocity) agree with the
+  independent SciPy baseline (benchmarks/scipy_baseline.py) over the whole trajectory
+  up to 2 s past the switch: tips, outputs and inputs at every save time;
 - the composite LQR's closed loop is stable (eigenvalues, and SciPy's CARE), and the
   composite LQR alone from t = 0 converges;
 - the velocity feedback's Lyapunov function ``W = q'^T M22 q' + q^T K1 q`` never
@@ -27,12 +30,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sl
+from helpers import TRACK_TOL, assert_matches_baseline
 
 import jaxflex as jf
 import jaxflex._simulate as _sim
 
 # ----------------------------------------------------------------- named tolerances
-TRACK_TOL = 1e-6  # exact tracking: max |y - y_ref| (m, rad)
 VISIBLE_TIP = 1e-3  # "visibly non-zero" tip deflection, m
 DAMPING_FACTOR = 10.0  # required envelope reduction within 10 s of the switch
 RTOL_SCIPY = 1e-9  # LQR against SciPy (relative, Frobenius norm)
@@ -41,6 +44,8 @@ W_RTOL = 1e-6  # allowed increase of W between samples, relative to W(t_s)
 T_SWITCH = 5.0
 T_FINAL = 15.0  # shared by the none / decoupled / velocity runs (one horizon, fewer compiles)
 N_SAVE = 301  # 0.05 s spacing
+# The SciPy baseline runs to here: 2 s past the switch, ~2 s of SciPy per closed loop.
+T_BASELINE = T_SWITCH + 2.0
 T_FINAL_COMPOSITE_ONLY = 40.0  # the composite LQR alone converges in tens of seconds
 
 
@@ -90,9 +95,9 @@ def test_inverse_control_alone_tracks_exactly_while_links_vibrate(runs):
     # Bounded persistent vibration: no damping of the envelope without a stabilizer.
     late = _envelope(ts, traj.tip_deflection, 9.0, 10.0)
     assert late > 0.5 * _envelope(ts, traj.tip_deflection, 5.0, 6.0)
-    # Cross-check against the independent SciPy baseline (benchmarks/scipy_baseline.py):
-    # peak tip deflections 0.0357 m (link 1) and 0.0079 m (link 2).
-    np.testing.assert_allclose(peak, [0.0357, 0.0079], rtol=0.02)
+    # The whole trajectory against the independent SciPy baseline.
+    ref = assert_matches_baseline(traj, "none", T_BASELINE)
+    assert np.abs(ref["tip"]).max() > VISIBLE_TIP
 
 
 # ------------------------------------------------------------------- the stabilizers
@@ -117,6 +122,8 @@ def test_stabilizer_keeps_exact_tracking_and_damps_vibration(runs, stabilizer):
     u_f = traj.u[:, -s:]
     assert np.abs(u_f[ts < T_SWITCH - 1e-9]).max() == 0.0
     assert np.abs(u_f[after]).max() > 0.0
+    # The whole trajectory, both phases, against the independent SciPy baseline.
+    assert_matches_baseline(traj, stabilizer, T_BASELINE)
 
 
 def test_stabilizers_leave_the_inverse_phase_unchanged(runs):

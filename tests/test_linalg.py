@@ -59,9 +59,20 @@ def test_gauss_solve_needs_and_does_pivoting():
 
 
 def test_singular_matrix_is_reported_by_det():
+    """The documented behaviour: a singular A gives det 0 (or NaN) and a non-finite x.
+
+    Here the elimination is exact (the second pivot is 4 - 2 * 2 = 0 in floating
+    point), so det is exactly 0: a NaN det would be a broken elimination, not this
+    matrix, and fails. Callers test ``~(|det| > tol)``, which also holds.
+    """
     A = np.array([[1.0, 2.0], [2.0, 4.0]])
-    _, det = gauss_solve(A, np.ones(2))
-    assert not abs(float(det)) > 1e-12
+    x, det = gauss_solve(A, np.ones(2))
+    assert float(det) == 0.0, det
+    assert not np.all(np.isfinite(np.asarray(x)))
+    # Nearly singular: det is small and finite, x finite (no false alarm).
+    x, det = gauss_solve(A + np.diag([0.0, 1e-9]), np.ones(2))
+    np.testing.assert_allclose(float(det), 1e-9, rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(x)))
 
 
 def test_vmap_and_grad_agree_with_lapack():

@@ -31,11 +31,17 @@ SIM_T_FINAL = 5.0  # s
 DRIFT_ENERGY = 1e-8  # max |E(t) - E(0)| / E(0) over the run
 DRIFT_MOMENTUM = 1e-8  # max |p(t) - p(0)| / |p(0)| and |L(t) - L(0)| / |L(0)|
 DRIFT_COM = 1e-8  # max |c(t) - c(0) - t v_c| / (|v_c| T) : uniform motion of the centre of mass
-FREQ_CLAMPED = 5e-3  # locked joint: cantilever frequencies lam_j^2 sqrt(EI / (rho l^4))
+# Locked joint: the cantilever frequencies lam_j^2 sqrt(EI / (rho l^4)) are exact for
+# the assumed modes (they are the eigenfunctions); what is left is the rounding of the
+# generalized eigensolve, measured 3.2e-15.
+FREQ_CLAMPED = 1e-12
 FREQ_HINGED = 1e-2  # free joint: hinged-free beam, first three modes (Ritz with 1 + n_e functions)
 FREQ_VS_REFERENCE = 1e-9  # jaxflex's linearized frequencies against the reference's
 RTOL_RIGID_ACC = 1e-9  # n_e = 0 forward dynamics against Newton-Euler
-TOL_RIGID_SIM = 1e-6  # 5 s trajectories, jaxflex against solve_ivp on Newton-Euler
+# 5 s trajectories, jaxflex (Dopri8, rtol 1e-10) against solve_ivp (DOP853, rtol 1e-11)
+# on Newton-Euler: the global error of the two integrations, measured 9e-11 (z) and
+# 4.6e-10 (zd) relative to max(1, |z|); ten times that.
+TOL_RIGID_SIM = 5e-9
 TOL_MODE = 1e-12  # mode shapes: normalization, orthogonality, |Phi(l)| = 2, reference
 TOL_MODE_BC = 1e-10  # boundary conditions, scaled by k_j^order
 Q_SCALE = 0.05  # modal coordinates of the random states (moderate deflections)
@@ -58,25 +64,23 @@ def _random_state(robot, rng, q_scale=Q_SCALE):
     return z, zd
 
 
-def _varied_robot(n_links, n_modes):
-    """Per-link parameters all different, an offset shoulder, hubs, point and patch actuators."""
+def _varied(n_links, n_modes):
+    """Per-link parameters all different, an offset shoulder, hubs, point and patch
+    actuators: ``(robot, reference params)``, both built from the same numbers."""
     lengths = [1.0, 0.8, 1.2][:n_links]
-    acts = []
-    for i, li in enumerate(lengths):
-        acts += [jf.Actuator(i, "point", end=0.5 * li), jf.Actuator(i, "point", end=li)]
-    acts.append(jf.Actuator(n_links - 1, "patch", start=0.2 * lengths[-1], end=0.7 * lengths[-1]))
-    return jf.Robot.make(
-        n_links,
-        n_modes,
-        platform_mass=10.0,
-        shoulder=(0.5, 0.1),
-        link_mass=[1.0, 0.7, 1.3][:n_links],
-        link_length=lengths,
-        EI=[60.0, 45.0, 80.0][:n_links],
-        payload_mass=0.2,
-        hub_mass=[0.1, 0.05, 0.2][:n_links],
-        actuators=acts,
-    )
+    numbers = dict(platform_mass=10.0, shoulder=(0.5, 0.1), link_mass=[1.0, 0.7, 1.3][:n_links],
+                   link_length=lengths, EI=[60.0, 45.0, 80.0][:n_links], payload_mass=0.2,
+                   hub_mass=[0.1, 0.05, 0.2][:n_links])
+    # (link, kind, start, end): point torquers at l/2 and l of every link, one patch.
+    stations = [(i, "point", 0.0, f * li) for i, li in enumerate(lengths) for f in (0.5, 1.0)]
+    stations.append((n_links - 1, "patch", 0.2 * lengths[-1], 0.7 * lengths[-1]))
+    acts = [jf.Actuator(i, kind, start if kind == "patch" else None, end)
+            for i, kind, start, end in stations]
+    robot = jf.Robot.make(n_links, n_modes, actuators=acts, **numbers)
+    params = R.make_params(n_links, n_modes, actuators=tuple(R.Actuator(*a) for a in stations),
+                           **numbers)
+    assert R.from_robot(robot) == params  # the robot holds the numbers it was given
+    return robot, params
 
 
 class _Sines(eqx.Module):
@@ -134,6 +138,43 @@ def test_mode_shapes_up_to_six():
         assert np.max(np.abs(got - want) / k**order) < TOL_MODE
 
 
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: jf.cantilever_roots(-1), r"^n_modes = -1; expected an integer >= 0"),
+        (lambda: jf.cantilever_roots(2.0), r"^n_modes = 2\.0; expected an integer"),
+        (lambda: jf.cantilever_roots([2]), r"^n_modes = \[2\]; expected an integer"),
+        (lambda: jf.mode_shape(0.5, 1.0, -2), r"^n_modes = -2; expected"),
+        (lambda: jf.mode_shape(0.5, -1.0, 2), r"^length = -1\.0 must be strictly positive"),
+        (lambda: jf.mode_slope(0.5, 0.0, 2), r"^length = 0\.0 must be strictly positive"),
+        (lambda: jf.mode_curvature(0.5, np.inf, 2), r"^length = inf contains a non-finite"),
+        (lambda: jf.mode_curvature(0.5, [1.0, 2.0], 2), r"^length has shape \(2,\); expected"),
+        (lambda: jf.mode_shape([0.2, 1.5], 1.0, 2),
+         r"^xi = \[0\.2 1\.5\] m is outside the link; expected 0 <= xi <= length = 1\.0"),
+        (lambda: jf.mode_slope(-0.1, 1.0, 2), r"^xi = -0\.1 m is outside the link"),
+        (lambda: jf.mode_curvature(np.nan, 1.0, 2), r"^xi = nan contains a non-finite"),
+    ],
+)
+def test_bad_mode_arguments_raise(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+@pytest.mark.parametrize("preset, n_modes, EI", [("paper", 2, 60.0), ("paper", 0, 60.0),
+                                                 ("paper_printed", 2, 120.0)])
+def test_paper_presets_hold_the_papers_numbers(preset, n_modes, EI):
+    """``Robot.paper()`` against MODEL.md §5 written out in the reference (J0 = 5/3 kg m²,
+    shoulder (0.5, 0), payload 0.2 kg, ...), with the calibrated EI = 60 N m² (the
+    printed 120 in ``paper_printed``)."""
+    robot = getattr(jf.Robot, preset)(2, n_modes)
+    assert R.from_robot(robot) == R.paper_params(2, n_modes, EI=EI)
+    np.testing.assert_array_equal(robot.platform_size, [0.5, 0.5])
+    assert robot.n_actuators == 4 and set(robot.actuator_kind) == {"point"}
+
+
 # ----------------------------------------------------------------------------- M, h, E, K
 
 
@@ -146,7 +187,7 @@ _jf_terms = eqx.filter_jit(
 
 def test_mass_matrix_symmetric_positive_definite():
     rng = np.random.default_rng(1)
-    for robot in (_varied_robot(2, 2), _varied_robot(3, 4)):
+    for robot, _ in (_varied(2, 2), _varied(3, 4)):
         for _ in range(5):
             z, _ = _random_state(robot, rng, q_scale=0.2)
             M = np.asarray(_jf_terms(robot, z, np.zeros_like(z))[0])
@@ -157,8 +198,7 @@ def test_mass_matrix_symmetric_positive_definite():
 @pytest.mark.parametrize("n_modes", [0, 1, 2, 3, 4])
 @pytest.mark.parametrize("n_links", [1, 2, 3])
 def test_model_matrices_against_quadrature(n_links, n_modes):
-    robot = _varied_robot(n_links, n_modes)
-    p = R.from_robot(robot)
+    robot, p = _varied(n_links, n_modes)
     rng = np.random.default_rng(10 * n_links + n_modes)
     K = np.asarray(jf.stiffness_matrix(robot))
     if n_modes:
@@ -188,8 +228,7 @@ def _jf_kinematics(robot, z, zd, u):
 
 
 def test_kinematics_energy_momentum_against_quadrature():
-    robot = _varied_robot(3, N_MODES_MAX)
-    p = R.from_robot(robot)
+    robot, p = _varied(3, N_MODES_MAX)
     stations = [[s * li for s in np.linspace(0.0, 1.0, 5)] for li in p.link_length]
 
     @jax.jit
@@ -222,7 +261,7 @@ def test_kinematics_energy_momentum_against_quadrature():
 def free_runs():
     """Paper robot from a random state: u = 0, and joint torques T2, T3 only (5 s each)."""
     robot = jf.Robot.paper(2, 2)
-    p = R.from_robot(robot)
+    p = R.paper_params(2, 2)
     rng = np.random.default_rng(3)
     z0, zd0 = _random_state(robot, rng, q_scale=0.02)
     zd0 *= 0.3
@@ -279,9 +318,9 @@ def test_momenta_conserved_under_joint_torques(free_runs):
 
 def test_cantilever_frequencies_on_a_massive_platform():
     n_e = 4
-    robot = jf.Robot.make(1, n_e, platform_mass=1e9, platform_inertia=1e9, payload_mass=0.0,
-                          actuators="none")
-    p = R.from_robot(robot)
+    heavy = dict(platform_mass=1e9, platform_inertia=1e9, payload_mass=0.0, actuators="none")
+    robot = jf.Robot.make(1, n_e, **heavy)
+    p = R.make_params(1, n_e, **heavy)
     z0 = np.zeros(robot.n)
     M, K = np.asarray(jf.mass_matrix(robot, z0)), np.asarray(jf.stiffness_matrix(robot))
     EI, rho, length = p.EI[0], p.link_mass[0] / p.link_length[0], p.link_length[0]
@@ -310,8 +349,7 @@ def test_cantilever_frequencies_on_a_massive_platform():
 
 @pytest.mark.parametrize("n_links", [1, 2, 3])
 def test_rigid_forward_dynamics_against_newton_euler(n_links):
-    robot = _varied_robot(n_links, 0)
-    p = R.from_robot(robot)
+    robot, p = _varied(n_links, 0)
     rng = np.random.default_rng(20 + n_links)
     for _ in range(3):
         z, zd = _random_state(robot, rng)
@@ -322,7 +360,7 @@ def test_rigid_forward_dynamics_against_newton_euler(n_links):
 
 def test_rigid_simulation_against_newton_euler():
     robot = jf.Robot.paper(2, 0, hub_mass=0.1)
-    p = R.from_robot(robot)
+    p = R.paper_params(2, 0, hub_mass=0.1)
     rng = np.random.default_rng(5)
     z0, zd0 = _random_state(robot, rng)
     zd0 *= 0.3

@@ -1,4 +1,8 @@
-"""The simulation driver: switching edge cases, failure statuses, batching, bad input."""
+"""The simulation driver: the switch, the fixed step, failure statuses, batching, bad input.
+
+Compile budget: the velocity design on the paper robot over 2 s, adaptive (every
+switching time: ``t_s`` is a leaf) and fixed-step, plus the batch and open-loop runs.
+"""
 
 import equinox as eqx
 import jax
@@ -13,6 +17,18 @@ N_SAVE = 11
 EXACT_TRACKING = 1e-9  # m, rad: inverse control from zero initial error
 
 
+# The fixed step: 1 ms is accurate (benchmarks/RESULTS.md §6: 4.9e-10 m in the tips over
+# the 20 s maneuver); a step that lands on the switch at 1 s and on T_FINAL.
+DT = 1e-3
+# Fixed step against adaptive (rtol 1e-7, atol 1e-9) over 2 s: the adaptive run's own
+# error, measured 1.4e-9 in z and 1.7e-7 in zd against a tight solution (rtol 1e-11),
+# which the 1 ms step matches to 2e-11; six times that.
+TOL_FIXED_Z, TOL_FIXED_ZD = 1e-8, 1e-6
+# Two runs with the same law up to t_s but different step sequences (one phase ends at
+# t_s, the other steps across it): apart by their integration errors, measured 1.6e-11.
+TOL_SAME_LAW = 1e-9
+
+
 @pytest.fixture(scope="module")
 def setup():
     robot = jf.Robot.paper()
@@ -25,16 +41,58 @@ def run(robot, maneuver, ctrl, **kw):
     return jf.simulate(robot, maneuver, ctrl, T_FINAL, n_save=N_SAVE, **kw)
 
 
-@pytest.mark.parametrize("t_switch", [0.0, 1.0, T_FINAL])
-def test_switch_anywhere_in_range(setup, t_switch):
+@pytest.fixture(scope="module")
+def switched(setup):
+    """Runs of the velocity design switched at ``t_s`` (one compile: t_s is a leaf)."""
     robot, maneuver, ctrl = setup
-    ctrl = eqx.tree_at(lambda c: c.t_switch, ctrl, jnp.asarray(t_switch))
-    traj = run(robot, maneuver, ctrl)
+    cache = {}
+
+    def get(t_switch):
+        if t_switch not in cache:
+            c = eqx.tree_at(lambda c: c.t_switch, ctrl, jnp.asarray(t_switch))
+            cache[t_switch] = jax.tree.map(np.asarray, run(robot, maneuver, c))
+        return cache[t_switch]
+
+    return get
+
+
+@pytest.mark.parametrize("t_switch", [0.0, 1.0, T_FINAL])
+def test_switch_anywhere_in_range(setup, switched, t_switch):
+    robot = setup[0]
+    traj = switched(t_switch)
     assert int(traj.status) == jf.Status.OK
     assert float(traj.t_switch) == t_switch
     assert np.max(np.abs(traj.tracking_error)) < EXACT_TRACKING
     np.testing.assert_allclose(traj.ts, np.linspace(0, T_FINAL, N_SAVE))
     assert traj.z.shape == (N_SAVE, robot.n) and traj.u.shape == (N_SAVE, robot.m)
+    # The link actuators are off before t_s and act after it (velocity feedback
+    # -E22^T q' is non-zero as soon as the links move). At t_s itself either phase.
+    u_f = np.abs(traj.u[:, robot.p:]).max(axis=1)
+    assert np.all(u_f[traj.ts < t_switch - 1e-9] == 0.0)
+    assert np.all(u_f[traj.ts > t_switch + 1e-9] > 1e-6)
+    # Another switching time gives the same run up to the earlier switch, and a
+    # different one after it.
+    other = switched(1.0 if t_switch != 1.0 else T_FINAL)
+    first = min(t_switch, float(other.t_switch))
+    same = traj.ts <= first + 1e-9
+    np.testing.assert_allclose(traj.z[same], other.z[same], rtol=0, atol=TOL_SAME_LAW)
+    gap = np.abs(traj.z[~same] - other.z[~same]).max(axis=1)
+    assert np.all(gap > 1e3 * TOL_SAME_LAW), gap  # measured 1.7e-4 m or more
+
+
+def test_fixed_step_matches_the_adaptive_solution(setup, switched):
+    robot, maneuver, ctrl = setup
+    adaptive = switched(1.0)
+    fixed = jax.tree.map(np.asarray, run(robot, maneuver, ctrl, dt=DT))
+    assert int(fixed.status) == jf.Status.OK
+    # Exactly T_FINAL / DT steps, none rejected: the constant step really ran.
+    assert int(fixed.num_steps) == round(T_FINAL / DT) and int(fixed.num_rejected) == 0
+    assert int(adaptive.num_steps) != int(fixed.num_steps)
+    np.testing.assert_allclose(fixed.ts, adaptive.ts, rtol=0, atol=0)
+    np.testing.assert_allclose(fixed.z, adaptive.z, rtol=0, atol=TOL_FIXED_Z)
+    np.testing.assert_allclose(fixed.zd, adaptive.zd, rtol=0, atol=TOL_FIXED_ZD)
+    np.testing.assert_allclose(fixed.u, adaptive.u, rtol=0,
+                               atol=1e-5 * np.abs(adaptive.u).max())
 
 
 def test_batch_reports_a_bad_sample_and_keeps_the_others(setup):
@@ -110,6 +168,44 @@ def test_maneuver_of_the_wrong_size(setup):
         jf.simulate(robot, wrong, ctrl, T_FINAL)
     with pytest.raises(ValueError, match="z0"):
         jf.simulate(robot, (np.zeros(3), np.zeros(3)), ctrl, T_FINAL)
+
+
+def test_status_message_of_every_status():
+    for status in jf.Status:
+        text = jf.status_message(status)
+        assert text and text == jf.status_message(np.int32(status)) == jf.status_message(
+            jnp.asarray(int(status)))
+    assert jf.status_message(0) == "ok"
+    assert len({jf.status_message(s) for s in jf.Status}) == len(jf.Status)
+
+
+@pytest.mark.xfail(strict=True, reason="status_message (jaxflex/_simulate.py) raises Python's "
+                   "bare enum error or accepts a float; its owner adds the check")
+@pytest.mark.parametrize("bad", [99, -1, 2.5, float("nan"), "ok"])
+def test_status_message_rejects_an_unknown_code(bad):
+    with pytest.raises(ValueError, match=r"\bcode\b.*expected"):
+        jf.status_message(bad)
+
+
+def test_trajectory_metrics_rejects_bad_input(setup, switched):
+    robot, maneuver, _ = setup
+    traj = jax.tree.map(jnp.asarray, switched(1.0))
+    metrics = jf.trajectory_metrics(robot, maneuver, traj)  # the good call works
+    assert np.all(np.isfinite(np.asarray(metrics.peak_tip_deflection)))
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), traj)
+    one_link = jf.Robot.paper(n_links=1)
+    cases = [
+        ((maneuver, maneuver, traj), r"^robot is a Maneuver; expected a jaxflex\.Robot"),
+        ((robot, traj, traj), r"^maneuver is a Trajectory; expected a jaxflex\.Maneuver"),
+        ((robot, maneuver, traj.z), r"^traj is a \w*Array\w*; expected a jaxflex\.Trajectory"),
+        ((robot, maneuver, batch), r"^traj\.ts has shape \(2, 11\); expected \(T,\).*vmap"),
+        ((one_link, maneuver, traj), r"^traj\.z has shape \(11, 9\), expected \(11, 6\)"),
+        ((robot, jf.Maneuver(np.zeros(4), np.zeros(4)), traj),
+         r"^maneuver\.y0 has shape \(4,\), expected \(5,\)"),
+    ]
+    for args, match in cases:
+        with pytest.raises(ValueError, match=match):
+            jf.trajectory_metrics(*args)
 
 
 def test_import_sets_the_xla_settings_unless_told_otherwise():
