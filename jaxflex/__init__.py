@@ -84,7 +84,9 @@ from ._modes import cantilever_roots as cantilever_roots
 from ._modes import mode_curvature as mode_curvature
 from ._modes import mode_shape as mode_shape
 from ._modes import mode_slope as mode_slope
+from ._montecarlo import AbstractScatter as AbstractScatter
 from ._montecarlo import MonteCarloResult as MonteCarloResult
+from ._montecarlo import Sample as Sample
 from ._montecarlo import Scatter as Scatter
 from ._montecarlo import monte_carlo as monte_carlo
 from ._reproduce import reproduce as reproduce

@@ -34,6 +34,10 @@ def add_parser(subparsers):
                              "(default: composite)")
     parser.add_argument("--t-switch", type=float, default=5.0,
                         help="switching time, s (default: 5)")
+    parser.add_argument("--gains", metavar="FILE", default=None,
+                        help="a gains file (tuned.json of jaxflex tune, or the explorer's "
+                             "export): run that design; its stabilizer and t_s replace "
+                             "--stabilizer and --t-switch")
     parser.add_argument("--seed", type=int, default=0,
                         help="random seed; sample i uses fold_in(key(seed), i) (default: 0)")
     parser.add_argument("--chunk", type=int, default=256,
@@ -106,7 +110,13 @@ def run(args) -> int:
     from ._montecarlo import monte_carlo, save_npz
 
     robot = jf.Robot.paper()
-    controller = jf.paper_controller(robot, args.stabilizer, t_switch=args.t_switch)
+    if args.gains is not None:
+        from tuning import load_tuned
+
+        controller = load_tuned(args.gains, robot)  # a bad file: one-line ValueError
+        args.stabilizer, args.t_switch = controller.stabilizer, float(controller.t_switch)
+    else:
+        controller = jf.paper_controller(robot, args.stabilizer, t_switch=args.t_switch)
     result = monte_carlo(
         robot, controller, args.n, seed=args.seed, t_final=args.t_final, chunk=args.chunk,
         progress=not args.no_progress, n_save=args.n_save, rtol=args.rtol, atol=args.atol,
@@ -116,6 +126,7 @@ def run(args) -> int:
     summary = dict(result.summary)
     summary["options"] = {
         "n": args.n, "stabilizer": args.stabilizer, "t_switch": args.t_switch,
+        "gains": args.gains,
         "seed": args.seed, "chunk": args.chunk, "t_final": args.t_final,
         "n_save": args.n_save, "rtol": args.rtol, "atol": args.atol,
         "max_steps": args.max_steps, "batch_max_steps": summary["timing"]["batch_max_steps"],

@@ -1,8 +1,10 @@
 """``jaxflex tune``: tune a stabilizer's gains on the paper maneuver by gradient descent.
 
-Writes into ``--out``: ``tuned.json`` (the gains in the paper's terms, the loss before
-and after), ``history.csv`` (one row per step), ``loss_history.png``,
-``maneuver_before_after.png`` and ``checkpoint/`` (for ``--resume``).
+Writes into ``--out``: ``tuned.json`` (the gains in the paper's terms, the objective,
+the loss before and after, the held-out comparison), ``history.csv`` (one row per
+step), ``holdout.json`` and ``holdout.csv`` (the held-out maneuvers),
+``loss_history.png``, ``maneuver_before_after.png``, ``holdout_histograms.png`` and
+``checkpoint/`` (for ``--resume``).
 """
 
 from __future__ import annotations
@@ -10,90 +12,132 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import time
 from pathlib import Path
 
 _STABILIZERS = ("composite", "decoupled", "velocity")
-#: Save points of the before/after simulations (plots and the peak |u_k|, which set the
-#: limits of the penalty): dense enough to catch the kick at the switch (see
-#: tuning.peak_inputs).
+#: Save points of the before/after simulations (plots and the peak |u_k|).
 _PLOT_N_SAVE = 20001
+#: Largest accepted save-point count of the loss's simulations (a (n_save, 2n + m)
+#: float64 array per sample and per reverse-mode checkpoint).
+_MAX_N_SAVE = 100_000
+_MAX_STEPS = 10**6
+_MAX_BATCH = 4096
+_MAX_HOLDOUT = 10**6
+
+_OBJECTIVE_HELP = (
+    "The default objective scores the window [--loss-from, --t-final] (default: from "
+    "the end of the reference, tau = 5 s, to 20 s): each term (tracking error, elastic "
+    "energy of the links, control effort, final state error) is divided by the untuned "
+    "design's own value, so the untuned design scores the number of its non-zero terms "
+    "(4 for composite; 3 for decoupled and velocity feedback, whose tracking is exact) "
+    "and each term reads as a ratio to it. The actuator limits (--limits untuned) are "
+    "the untuned design's own peak |u_k| over the whole maneuver; their penalty covers "
+    "the whole horizon, and the result is the best iterate that never exceeded them. "
+    "lambda_e is tuned only when some maneuver of the batch starts off its reference "
+    "(--batch > 1): on the nominal maneuver tracking is exact and its gradient is zero."
+)
 
 
-def _int_at_least(low: int):
-    """An argparse ``type``: an integer ``>= low``, else a one-line usage error."""
+def _int_in(low: int, high: int):
+    """An argparse ``type``: an integer in ``[low, high]``, else a one-line usage error."""
 
     def parse(text):
         try:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"{v} must be >= {low}")
+        if not low <= v <= high:
+            raise argparse.ArgumentTypeError(f"{v} is outside [{low}, {high}]")
         return v
 
     return parse
 
 
-_positive_int = _int_at_least(1)
-_nonneg_int = _int_at_least(0)
+def _finite_float(low: float = -math.inf, *, above: bool = False):
+    """An argparse ``type``: a finite float ``>= low`` (``> low`` with ``above``)."""
+
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{v} is not finite")
+        if v < low or (above and v == low):
+            raise argparse.ArgumentTypeError(f"{v} must be {'>' if above else '>='} {low:g}")
+        return v
+
+    return parse
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``tune`` on the ``jaxflex`` command's subparsers."""
     parser = subparsers.add_parser(
         "tune",
-        help="tune a stabilizer's gains (Q, R / Q_f, R_f / lambda, lambda_e, t_s) by "
+        help="tune a stabilizer's gains (Q, R / Q_f, R_f / lambda, t_s, lambda_e) by "
         "gradient descent through the simulation",
         description=(
-            "Tune the gains of the paper controller with one stabilizer (its LQR weight "
-            "diagonals or velocity gain, the inverse controller's pole lambda_e and the "
-            "switching time t_s) on the paper maneuver, by Adam on the gradient of the "
-            "closed-loop loss (tracking error, elastic energy, control effort, soft "
-            "actuator limits, final state error). Batches > 1 add samples with masses and "
-            "EI perturbed by up to 20% and random initial deflections and velocities. "
-            "Writes tuned.json, history.csv, loss_history.png, maneuver_before_after.png "
-            "and checkpoint/ into the output folder."
+            "Tune the gains of the paper controller with one stabilizer (composite: "
+            "diag Q, diag R and t_s; decoupled: diag Q_f, diag R_f and t_s; velocity "
+            "feedback: lambda and t_s; lambda_e too when the batch has initial errors) "
+            "on the paper maneuver, by Adam (or L-BFGS) on the gradient of the "
+            "closed-loop loss. " + _OBJECTIVE_HELP + " Batches > 1 add maneuvers drawn "
+            "from jaxflex montecarlo's perturbation model (initial errors, masses, EI, "
+            "payload). After tuning, the untuned and the tuned design are compared on "
+            "--holdout maneuvers of another seed. Writes tuned.json, history.csv, "
+            "holdout.json, holdout.csv, loss_history.png, maneuver_before_after.png, "
+            "holdout_histograms.png and checkpoint/ into the output folder."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--stabilizer", choices=_STABILIZERS, default="composite",
                         help="the stabilizer whose gains are tuned")
-    parser.add_argument("--steps", type=_nonneg_int, default=100, metavar="N",
+    parser.add_argument("--steps", type=_int_in(0, _MAX_STEPS), default=100, metavar="N",
                         help="total optimizer steps (counting those before a --resume)")
-    parser.add_argument("--batch", type=_positive_int, default=1, metavar="B",
+    parser.add_argument("--batch", type=_int_in(1, _MAX_BATCH), default=1, metavar="B",
                         help="maneuvers per step: sample 0 is the nominal one, the others are "
-                        "perturbed (masses, EI, initial state)")
-    parser.add_argument("--seed", type=int, default=0, metavar="S",
-                        help="seed of the perturbed samples")
+                        "Monte Carlo samples (jaxflex montecarlo's scatter, seed --seed)")
+    parser.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
+                        help="seed of the Monte Carlo stream the batches come from")
+    parser.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
+                        help="adam (normalized gradient, --lr) or lbfgs (optax.lbfgs with "
+                        "its zoom line search; for --batch 1, whose loss is deterministic)")
+    parser.add_argument("--holdout", type=_int_in(0, _MAX_HOLDOUT), default=256, metavar="N",
+                        help="held-out Monte Carlo maneuvers to compare the untuned and the "
+                        "tuned design on (0: none)")
+    parser.add_argument("--holdout-seed", type=_int_in(0, 2**32 - 1), default=None,
+                        metavar="S", help="seed of the held-out maneuvers (default: --seed + 1 "
+                        "modulo 2**32, a stream the tuner never draws from)")
     parser.add_argument("--out", metavar="DIR", default="tuned",
                         help="output folder (created if missing)")
     parser.add_argument("--resume", action="store_true",
                         help="continue from DIR/checkpoint (same options required)")
-    parser.add_argument("--t-final", type=float, default=20.0, metavar="S",
-                        help="simulated horizon of each maneuver, s")
-    parser.add_argument("--t-switch", type=float, default=5.0, metavar="S",
-                        help="initial switching time, s (the paper's); tuned within "
-                        "(0.05, 0.95) * t_final")
-    parser.add_argument("--lr", type=float, default=0.05, metavar="RATE",
-                        help="Adam step size, in log-gain units (0.05 = about 5%% per step)")
-    parser.add_argument("--checkpoint-every", type=_positive_int, default=10, metavar="K",
-                        help="write a checkpoint every K steps (and at the end)")
-    parser.add_argument("--n-save", type=_positive_int, default=101, metavar="N",
+    parser.add_argument("--t-final", type=_finite_float(0, above=True), default=20.0,
+                        metavar="S", help="simulated horizon of each maneuver, s")
+    parser.add_argument("--t-switch", type=_finite_float(0, above=True), default=5.0,
+                        metavar="S", help="initial switching time, s (the paper's); tuned "
+                        "within (0.05, 0.95) * t_final")
+    parser.add_argument("--lr", type=_finite_float(0, above=True), default=0.05,
+                        metavar="RATE", help="Adam step size, in log-gain units (0.05 = about "
+                        "5%% per step)")
+    parser.add_argument("--checkpoint-every", type=_int_in(1, _MAX_STEPS), default=10,
+                        metavar="K", help="write a checkpoint every K steps (and at the end)")
+    parser.add_argument("--n-save", type=_int_in(2, _MAX_N_SAVE), default=101, metavar="N",
                         help="save points of each simulation of the loss (final state, peaks)")
-    parser.add_argument("--rtol", type=float, default=1e-7,
+    parser.add_argument("--rtol", type=_finite_float(0, above=True), default=1e-7,
                         help="relative tolerance of the ODE solver (atol = rtol / 100)")
-    parser.add_argument("--limits", choices=("paper", "none"), default="paper",
-                        help="actuator limits of the soft penalty: the paper design's peak "
-                        "|u_k| on this maneuver, or none")
-    parser.add_argument("--limit-weight", type=float, default=100.0, metavar="W",
-                        help="weight of the actuator-limit penalty, 1/(N^2 s), as in "
-                        "tuning.LossWeights; the switch's input jump lasts ~1 ms, so "
-                        "holding the peaks to the limits takes ~1e5")
-    parser.add_argument("--loss-from", type=float, default=0.0, metavar="S",
-                        help="the loss integrates from this time, s (e.g. 5 = the end of the "
-                        "reference, to score the stabilization alone)")
+    parser.add_argument("--limits", choices=("untuned", "none"), default="untuned",
+                        help="actuator limits of the penalty: the untuned design's own peak "
+                        "|u_k| (the largest over the first batch), or none")
+    parser.add_argument("--limit-weight", type=_finite_float(0, above=True), default=1e6,
+                        metavar="W", help="weight of the limit penalty, 1/s, on the squared "
+                        "relative excess (the switch's input jump lasts a few ms)")
+    parser.add_argument("--loss-from", type=_finite_float(0), default=None, metavar="S",
+                        help="start of the scored window, s (default: the end of the "
+                        "reference, tau = 5 s)")
     parser.add_argument("--printed-stiffness", action="store_true",
                         help="use the paper's printed EI = 120 N m^2 instead of the calibrated "
                         "EI = 60 N m^2")
@@ -106,24 +150,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _check_args(args) -> Path:
     from ._cli import UsageError
 
-    if not (args.t_final > 0):
-        raise UsageError(f"--t-final {args.t_final}: expected a positive number of seconds")
     lo, hi = 0.05 * args.t_final, 0.95 * args.t_final
     if not lo < args.t_switch < hi:
         raise UsageError(
             f"--t-switch {args.t_switch}: expected strictly inside ({lo:g}, {hi:g}) s, "
             f"i.e. (0.05, 0.95) * --t-final"
         )
-    if not args.lr > 0:
-        raise UsageError(f"--lr {args.lr}: expected > 0")
-    if not 0 < args.rtol < 1:
+    if not args.rtol < 1:
         raise UsageError(f"--rtol {args.rtol}: expected 0 < rtol < 1")
-    if not 0 <= args.loss_from < args.t_final:
+    if args.loss_from is not None and not args.loss_from < args.t_final:
         raise UsageError(f"--loss-from {args.loss_from}: expected 0 <= S < --t-final")
-    if args.n_save < 2:
-        raise UsageError(f"--n-save {args.n_save}: expected >= 2")
-    if not 0 < args.limit_weight < float("inf"):
-        raise UsageError(f"--limit-weight {args.limit_weight}: expected a finite weight > 0")
+    if args.optimizer == "lbfgs" and args.batch > 1:
+        raise UsageError(
+            f"--optimizer lbfgs with --batch {args.batch}: a line search needs the "
+            "deterministic loss of --batch 1 (each step of a larger batch draws new maneuvers)"
+        )
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -132,7 +173,7 @@ def _check_args(args) -> Path:
     if not os.access(out, os.W_OK):
         raise UsageError(f"--out {args.out}: the folder is not writable")
     if args.resume:
-        from tuning._checkpoint import checkpoint_exists
+        from tuning import checkpoint_exists
 
         if not checkpoint_exists(out / "checkpoint"):
             raise UsageError(
@@ -150,6 +191,36 @@ def write_history_csv(path, history, columns) -> None:
             writer.writerow({k: row.get(k, "") for k in columns})
 
 
+def write_holdout_csv(path, per_sample, input_names) -> None:
+    """``holdout.csv``: one row per held-out sample and design."""
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["design", "index", "status", "loss", "settling_time", "peak_tip",
+                         *[f"peak_{u}" for u in input_names]])
+        for name, rows in per_sample.items():
+            for i in range(len(rows["status"])):
+                writer.writerow([name, i, int(rows["status"][i]), float(rows["loss"][i]),
+                                 float(rows["settling_time"][i]), float(rows["peak_tip"][i]),
+                                 *[float(x) for x in rows["peak_u"][i]]])
+
+
+def _holdout_verdict(summary: dict) -> dict:
+    """Whether the tuned design beats the untuned one on the held-out set (issue targets:
+    lower median and 95th percentile of the loss and of the settling time, no higher
+    95th percentile of any peak input)."""
+    d = summary["designs"]
+    if not d.get("tuned") or not d.get("untuned"):
+        return {}
+    a, b = d["untuned"], d["tuned"]
+    out = {}
+    for k in ("loss", "settling_time"):
+        for p in ("p50", "p95"):
+            out[f"{k}_{p}_lower"] = bool(b[k][p] < a[k][p])
+    out["peak_u_p95_not_higher"] = bool(all(
+        x <= y * (1 + 1e-9) for x, y in zip(b["peak_u"]["p95"], a["peak_u"]["p95"])))
+    return out
+
+
 def run(args) -> int:
     """Run ``jaxflex tune``; 0 on success, 1 if the tuned design fails to simulate."""
     import matplotlib
@@ -163,54 +234,106 @@ def run(args) -> int:
     import jaxflex as jf
     import tuning
 
-    from ._plot_tuning import plot_loss_history, plot_maneuver_comparison
+    from ._plot_tuning import (
+        plot_holdout_histograms,
+        plot_loss_history,
+        plot_maneuver_comparison,
+    )
 
     robot = (jf.Robot.paper_printed() if args.printed_stiffness else jf.Robot.paper())
     maneuver = jf.Maneuver.paper()
+    t_from = float(maneuver.tau) if args.loss_from is None else args.loss_from
     options = tuning.SimOptions(t_final=args.t_final, n_save=args.n_save, rtol=args.rtol,
                                 atol=args.rtol / 100)
     config = tuning.TuneConfig(
         stabilizer=args.stabilizer, options=options, t_switch=args.t_switch,
         batch_size=args.batch, seed=args.seed, learning_rate=args.lr,
-        checkpoint_every=args.checkpoint_every,
+        checkpoint_every=args.checkpoint_every, optimizer_name=args.optimizer,
     )
-    paper = jf.paper_controller(robot, args.stabilizer, args.t_switch)
-    print(f"simulating the paper design ({args.stabilizer}, t_s = {args.t_switch} s) ...",
-          flush=True)
-    peaks_before, before = tuning.peak_inputs(robot, maneuver, paper, args.t_final,
-                                              n_save=_PLOT_N_SAVE, rtol=args.rtol,
-                                              atol=args.rtol / 100)
-    weights = tuning.LossWeights(t_from=args.loss_from)
-    weights = weights.replace(limit=args.limit_weight)
-    if args.limits == "paper":
-        weights = weights.with_limits(peaks_before)
-    tuner = tuning.Tuner(robot, maneuver, config, weights=weights)
+    print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
+          f"the first batch: limits and normalization ...", flush=True)
+    tuner = tuning.Tuner(robot, maneuver, config, t_from=t_from, limit_weight=args.limit_weight,
+                         limits=args.limits == "untuned")
+    untuned = tuner.untuned
+    frozen_note = {
+        g: "not tuned: every maneuver of the batch starts on its reference, where the "
+        "inverse controller tracks exactly and the gradient of the loss with respect to "
+        "lambda_e is zero (use --batch > 1 for maneuvers with initial errors)"
+        for g in tuner.frozen
+    }
+    for g, why in frozen_note.items():
+        print(f"{g}: {why}", flush=True)
     result = tuner.run(args.steps, checkpoint_dir=out / "checkpoint", resume=args.resume,
                        progress=not args.quiet)
+    tune_s = time.perf_counter() - start
     eval_before = tuner.evaluate(tuner.init_params)
     eval_after = tuner.evaluate(result.params)
+    plot_kw = dict(n_save=_PLOT_N_SAVE, rtol=args.rtol, atol=args.rtol / 100)
+    peaks_before, before = tuning.peak_inputs(robot, maneuver, tuner.controller(tuner.init_params),
+                                              args.t_final, **plot_kw)
     peaks_after, after = tuning.peak_inputs(robot, maneuver, result.controller, args.t_final,
-                                            n_save=_PLOT_N_SAVE, rtol=args.rtol,
-                                            atol=args.rtol / 100, throw=False)
+                                            throw=False, **plot_kw)
+    holdout_summary = None
+    if args.holdout > 0:
+        seed = (args.seed + 1) % 2**32 if args.holdout_seed is None else args.holdout_seed
+        print(f"held-out comparison on {args.holdout} maneuvers (seed {seed}) ...", flush=True)
+        ho = tuning.holdout(robot, maneuver, {"untuned": tuner.init_params,
+                                              "tuned": result.params},
+                            tuner.weights, options, n=args.holdout, seed=seed,
+                            scatter=config.scatter, progress=not args.quiet)
+        holdout_summary = ho.summary
+        holdout_summary["verdict"] = _holdout_verdict(ho.summary)
+        inputs = [f"u{k + 1}" for k in range(robot.m)]
+        holdout_summary["inputs"] = inputs
+        with open(out / "holdout.json", "w") as f:
+            json.dump(holdout_summary, f, indent=2, allow_nan=True)
+            f.write("\n")
+        write_holdout_csv(out / "holdout.csv", ho.per_sample, inputs)
+        fig = plot_holdout_histograms(ho.per_sample,
+                                      title=f"{args.stabilizer}: {args.holdout} held-out "
+                                      f"maneuvers (seed {seed})")
+        fig.savefig(out / "holdout_histograms.png", dpi=120)
 
+    limit_ratio = (peaks_after / np.asarray(tuner.weights.u_limit)).tolist() if np.all(
+        np.isfinite(np.asarray(tuner.weights.u_limit))) else None
     tuning.save_tuned(
         out / "tuned.json", result.params,
         paper=tuning.tuned_dict(tuner.init_params),
+        objective={
+            "scored_window_s": [t_from, args.t_final],
+            "limit_window_s": [0.0, args.t_final],
+            "weights": tuner.weights.as_dict(),
+            "scored_terms": list(tuning.active_terms(tuner.weights)),
+            "untuned_terms_unweighted": None if untuned is None else untuned["terms"],
+            "limits": "the untuned design's own peak |u_k|" if args.limits == "untuned"
+            else "none",
+            "description": _OBJECTIVE_HELP,
+        },
+        not_tuned=frozen_note,
         loss_before=eval_before, loss_after=eval_after,
+        loss_ratio=eval_after["loss"] / eval_before["loss"],
         peak_u_before=peaks_before.tolist(), peak_u_after=peaks_after.tolist(),
-        u_limit=np.asarray(weights.u_limit).tolist(),
-        steps=result.step, skipped_updates=result.n_skipped,
+        peak_u_after_over_limit=limit_ratio,
+        steps=result.step, selected_step=result.selected_step,
+        skipped_updates=result.n_skipped, tuning_wall_s=tune_s,
+        optimizer=args.optimizer, holdout=holdout_summary,
         robot=robot.label, config=config.as_dict(),
     )
     write_history_csv(out / "history.csv", result.history, tuning.HISTORY_COLUMNS)
     title = f"{args.stabilizer}: loss {eval_before['loss']:.4g} -> {eval_after['loss']:.4g}"
     fig = plot_loss_history(result.history, title=title)
     fig.savefig(out / "loss_history.png", dpi=120)
-    fig = plot_maneuver_comparison(before, after, title=f"paper maneuver, {args.stabilizer}")
+    fig = plot_maneuver_comparison(before, after, labels=("untuned", "tuned"),
+                                   title=f"paper maneuver, {args.stabilizer}")
     fig.savefig(out / "maneuver_before_after.png", dpi=120)
     print(json.dumps({"loss_before": eval_before["loss"], "loss_after": eval_after["loss"],
-                      "steps": result.step, "skipped_updates": result.n_skipped}))
-    print(f"wrote tuned.json, history.csv, loss_history.png, maneuver_before_after.png to "
+                      "loss_ratio": eval_after["loss"] / eval_before["loss"],
+                      "selected_step": result.selected_step, "steps": result.step,
+                      "skipped_updates": result.n_skipped,
+                      "max_peak_over_limit": None if limit_ratio is None else max(limit_ratio),
+                      "holdout_verdict": None if holdout_summary is None
+                      else holdout_summary["verdict"]}))
+    print(f"wrote tuned.json, history.csv, plots{', holdout' if holdout_summary else ''} to "
           f"{out} ({time.perf_counter() - start:.1f} s)")
     if int(after.status) != jf.Status.OK:
         print(f"the tuned design failed to simulate: {jf.status_message(after.status)}")

@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["plot_loss_history", "plot_maneuver_comparison"]
+__all__ = ["plot_holdout_histograms", "plot_loss_history", "plot_maneuver_comparison"]
 
 _TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
 
@@ -112,4 +112,59 @@ def plot_maneuver_comparison(before, after, *, labels: tuple[str, str] = ("paper
         ax.legend(fontsize=7, ncol=2)
     if title:
         ax_e.set_title(title)
+    return fig
+
+
+def plot_holdout_histograms(per_sample: Mapping[str, Mapping[str, np.ndarray]], *,
+                            input_labels: Sequence[str] | None = None, title: str = ""):
+    """Histograms of the held-out maneuvers, one colour per design (e.g. untuned, tuned).
+
+    Args:
+        per_sample: ``tuning.HoldoutResult.per_sample``: per design, ``loss``,
+            ``status``, ``settling_time``, ``peak_tip`` and ``peak_u`` (n, m).
+        input_labels: names of the inputs; the panel of peak inputs shows the largest
+            peak of each sample relative to the first design's median peak per input.
+        title: figure title.
+
+    Returns:
+        The Figure (four axes: loss, settling time, peak tip deflection, relative peak
+        input). Only the samples that every design simulated are drawn.
+    """
+    names = list(per_sample)
+    ok = np.ones(np.shape(per_sample[names[0]]["status"]), dtype=bool)
+    for rows in per_sample.values():
+        ok &= np.asarray(rows["status"]) == 0
+    fig = _figure(figsize=(10, 6.5), layout="constrained")
+    axes = fig.subplots(2, 2).ravel()
+    ref_u = np.median(np.asarray(per_sample[names[0]]["peak_u"])[ok], axis=0)
+    ref_u = np.where(ref_u > 0, ref_u, 1.0)
+    panels = [
+        ("loss", "loss (tuner's objective)", True, lambda r: np.asarray(r["loss"])),
+        ("settling_time", "settling time [s]", False, lambda r: np.asarray(r["settling_time"])),
+        ("peak_tip", "peak tip deflection [mm]", False,
+         lambda r: 1e3 * np.asarray(r["peak_tip"])),
+        ("peak_u", f"largest peak |u_k| / {names[0]} median", False,
+         lambda r: np.max(np.asarray(r["peak_u"]) / ref_u, axis=1)),
+    ]
+    for ax, (_, label, log, get) in zip(axes, panels):
+        values = {name: get(per_sample[name])[ok] for name in names}
+        finite = np.concatenate([v[np.isfinite(v)] for v in values.values()])
+        if finite.size == 0:
+            ax.set_title(f"{label}: no finite value")
+            continue
+        lo, hi = finite.min(), finite.max()
+        if log and lo > 0:
+            bins = np.geomspace(lo, hi if hi > lo else lo * 1.01, 30)
+            ax.set_xscale("log")
+        else:
+            bins = np.linspace(lo, hi if hi > lo else lo + 1e-9, 30)
+        for name, v in values.items():
+            n_inf = int(np.sum(~np.isfinite(v)))
+            tag = f" ({n_inf} never settle)" if n_inf else ""
+            ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.55,
+                    label=f"{name}: median {np.median(v):.3g}{tag}")
+        ax.set_xlabel(label)
+        ax.set_ylabel("maneuvers")
+        ax.legend(fontsize=8)
+    fig.suptitle(title or f"held-out maneuvers ({int(ok.sum())} compared)")
     return fig

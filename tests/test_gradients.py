@@ -6,8 +6,9 @@
 2. The tuner's closed-loop loss (``tuning.batch_loss``: simulation, running cost
    integrated in the ODE, two phases joined at ``t_s``): the gradient with respect to
    each parameter group (``lambda_e``, ``t_s``, ``diag Q``, ``diag R`` for the composite
-   stabilizer; ``diag Q_f``, ``diag R_f`` for the decoupled one; ``lambda`` for velocity
-   feedback), as a directional derivative along a random direction per group.
+   stabilizer; ``diag Q_f``, ``diag R_f`` and ``t_s`` for the decoupled one; ``lambda``
+   and ``t_s`` for velocity feedback), as a directional derivative along a random
+   direction per group.
 
 Cost: each closed-loop configuration compiles once (its value-and-gradient function,
 also used for the finite differences), so the problem is small: one link with one
@@ -62,9 +63,16 @@ def tiny_problem():
     return robot, maneuver, weights
 
 
-def make_batch(robot, size, seed=0):
+# The perturbation model of the batches: jaxflex.Scatter's defaults, with the start and
+# the target scattered by a tenth of their default half-widths (the tiny maneuver moves
+# 0.5 m in 2 s).
+SCATTER = jf.Scatter(y0_position=0.05, y0_angle=0.01, target_position=0.05,
+                     target_angle=0.01)
+
+
+def make_batch(robot, maneuver, size, seed=0):
     """The batch of the gradient checks: sample 0 nominal, the others perturbed."""
-    return tn.sample_batch(jax.random.PRNGKey(seed), robot, tn.Uncertainty(), size)
+    return tn.draw_batch(robot, maneuver, size, seed=seed, scatter=SCATTER)
 
 
 # ----------------------------------------------------------------------------- LQR
@@ -118,7 +126,9 @@ def test_lqr_gradient_matches_finite_differences(lqr_problem, which):
 
 
 # ----------------------------------------------------------------------------- closed loop
-# Groups checked per stabilizer (lambda_e and t_s once, with the composite one).
+# Groups checked per stabilizer (lambda_e once, with the composite one). The switching
+# time t_s with each design: its gradient goes through the join of the two phases,
+# where each design changes the law differently (all inputs; the link inputs only).
 CHECKS = [
     ("composite", "log_lambda_e"),
     ("composite", "switch_logit"),
@@ -126,7 +136,9 @@ CHECKS = [
     ("composite", "log_r"),
     ("decoupled", "log_qf"),
     ("decoupled", "log_rf"),
+    ("decoupled", "switch_logit"),
     ("velocity", "log_velocity_gain"),
+    ("velocity", "switch_logit"),
 ]
 
 
@@ -140,11 +152,10 @@ def closed_loop():
         if stabilizer not in cache:
             params = tn.TunableParams.paper(robot, stabilizer, T_SWITCH, T_BOUNDS)
             size = BATCH_COMPOSITE if stabilizer == "composite" else 1
-            batch = make_batch(robot, size)
+            batch = make_batch(robot, maneuver, size)
 
             def value_and_grad(p):
-                (loss, aux), (g, _) = tn.batch_value_and_grad(
-                    (p, weights), batch, robot, maneuver, OPTIONS)
+                (loss, aux), (g, _) = tn.batch_value_and_grad((p, weights), batch, OPTIONS)
                 return loss, aux, g
 
             loss, aux, g = value_and_grad(params)
@@ -178,9 +189,8 @@ def test_terms_from_the_weight_gradient_sum_to_the_loss(closed_loop):
     """The breakdown read off ``d loss / d weights`` adds up to the loss."""
     robot, maneuver, weights = tiny_problem()
     params = closed_loop("composite")[0]
-    batch = make_batch(robot, BATCH_COMPOSITE)
-    (loss, _), (_, gw) = tn.batch_value_and_grad((params, weights), batch, robot, maneuver,
-                                                 OPTIONS)
+    batch = make_batch(robot, maneuver, BATCH_COMPOSITE)
+    (loss, _), (_, gw) = tn.batch_value_and_grad((params, weights), batch, OPTIONS)
     terms = tn.terms_from_weight_gradient(weights, gw)
     assert all(float(v) > 0 for v in terms.values()), terms
     np.testing.assert_allclose(sum(float(v) for v in terms.values()), float(loss), rtol=1e-12)
@@ -192,12 +202,12 @@ def test_batch_loss_is_the_mean_of_self_contained_single_losses(closed_loop):
     ``closed_loop_loss``, gives the same loss, and the batch loss is their mean."""
     robot, maneuver, weights = tiny_problem()
     params, _, loss0, _ = closed_loop("composite")
-    batch = make_batch(robot, BATCH_COMPOSITE)
+    batch = make_batch(robot, maneuver, BATCH_COMPOSITE)
 
     @jax.jit
     def single(p, sample):
-        r, m = tn.perturb(robot, maneuver, sample)
-        return tn.closed_loop_loss(p, r, m, weights, "composite", OPTIONS)[0]
+        return tn.closed_loop_loss(p, sample.robot, sample.maneuver, weights, "composite",
+                                   OPTIONS)[0]
 
     losses = [float(single(params, jax.tree.map(lambda x, i=i: x[i], batch)))
               for i in range(BATCH_COMPOSITE)]

@@ -1,4 +1,5 @@
-"""The tuner: a short run lowers the loss, resume is exact, bad inputs are refused.
+"""The tuner: a short run lowers the loss, resume is exact, bad inputs are refused, the
+default objective is normalized, batches are monte_carlo's samples.
 
 The runs use tests/test_gradients.py's problem (one link, one mode, 5 s) with the same
 sizes and options, so the compiled gradient is shared with the gradient checks.
@@ -11,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_gradients import BATCH_COMPOSITE, OPTIONS, T_BOUNDS, T_SWITCH, tiny_problem
+from test_gradients import BATCH_COMPOSITE, OPTIONS, SCATTER, T_BOUNDS, T_SWITCH, tiny_problem
 
 import jaxflex as jf
 import tuning as tn
@@ -23,8 +24,8 @@ LEARNING_RATE = 0.1
 
 def config(**kw):
     base = dict(stabilizer="composite", options=OPTIONS, t_switch=T_SWITCH, t_bounds=T_BOUNDS,
-                batch_size=BATCH_COMPOSITE, seed=3, learning_rate=LEARNING_RATE,
-                checkpoint_every=1)
+                batch_size=BATCH_COMPOSITE, scatter=SCATTER, seed=3,
+                learning_rate=LEARNING_RATE, checkpoint_every=1)
     base.update(kw)
     return tn.TuneConfig(**base)
 
@@ -37,14 +38,17 @@ def make_tuner(**kw):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """The uninterrupted run, and the same run interrupted after INTERRUPT steps and
-    resumed from its checkpoint by a new Tuner."""
+    resumed from its checkpoint by a new Tuner (whose computed steps are counted)."""
     d_full = tmp_path_factory.mktemp("full")
     d_cut = tmp_path_factory.mktemp("cut")
     full = make_tuner().run(STEPS, checkpoint_dir=d_full)
-    make_tuner().run(INTERRUPT, checkpoint_dir=d_cut)
+    cut = make_tuner().run(INTERRUPT, checkpoint_dir=d_cut)
     resumed_tuner = make_tuner()
-    resumed = resumed_tuner.run(STEPS, checkpoint_dir=d_cut, resume=True)
-    return {"full": full, "resumed": resumed, "dir_full": d_full, "dir_cut": d_cut}
+    computed = []
+    resumed = resumed_tuner.run(STEPS, checkpoint_dir=d_cut, resume=True,
+                                callback=lambda row: computed.append(row["step"]))
+    return {"full": full, "cut": cut, "resumed": resumed, "computed": computed,
+            "dir_full": d_full, "dir_cut": d_cut}
 
 
 def test_short_run_lowers_the_loss(runs):
@@ -62,6 +66,10 @@ def test_short_run_lowers_the_loss(runs):
 def test_resume_continues_exactly(runs):
     full, resumed = runs["full"], runs["resumed"]
     assert resumed.step == STEPS
+    # The resumed run computes only the remaining steps ...
+    assert runs["computed"] == list(range(INTERRUPT + 1, STEPS + 1))
+    # ... and keeps the history rows written before the interruption unchanged.
+    assert resumed.history[:INTERRUPT] == runs["cut"].history
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     keys = ("step", "loss", "loss_nominal", *tn.TERMS, "grad_norm", "t_switch")
@@ -134,14 +142,14 @@ def test_bad_config_is_refused(kwargs, match):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(effort=0.0), "effort"),
+    (dict(effort=-1e-3), "effort"),
     (dict(tracking=-1.0), "tracking"),
     (dict(terminal=np.inf), "terminal"),
     (dict(u_limit=0.0), "u_limit"),
     (dict(limit_softness=-0.1), "limit_softness"),
     (dict(t_from=-1.0), "t_from"),
 ])
-def test_non_positive_weights_are_refused(kwargs, match):
+def test_negative_weights_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         tn.LossWeights(**kwargs)
 
@@ -153,11 +161,15 @@ def test_bad_problem_is_refused():
     with pytest.raises(ValueError, match="t_switch"):
         tn.Tuner(robot, maneuver, config(t_switch=4.9))
     with pytest.raises(ValueError, match="empty batch"):
-        tn.sample_batch(jax.random.PRNGKey(0), robot, tn.Uncertainty(), 0)
+        tn.draw_batch(robot, maneuver, 0)
+    with pytest.raises(ValueError, match="seed"):
+        tn.draw_batch(robot, maneuver, 2, seed=2**32)
     with pytest.raises(ValueError, match="stabilizer"):
         tn.TunableParams.paper(robot, "composite_only")
-    with pytest.raises(ValueError, match="Uncertainty.mass"):
-        tn.Uncertainty(mass=1.5)
+    with pytest.raises(ValueError, match="scatter"):
+        config(scatter="wide")
+    with pytest.raises(ValueError, match="t_from"):
+        tn.Tuner(robot, maneuver, config(), t_from=OPTIONS.t_final)
     params = tn.TunableParams.paper(robot, "composite", T_SWITCH, T_BOUNDS)
     with pytest.raises(ValueError, match="params were built for"):
         tn.closed_loop_loss(params, robot, maneuver, tn.LossWeights(), "velocity", OPTIONS)
@@ -218,3 +230,94 @@ def test_tuned_result_is_a_paper_controller(runs):
     ctrl = runs["full"].controller
     assert isinstance(ctrl, jf.PaperController) and ctrl.stabilizer == "composite"
     assert T_BOUNDS[0] < float(ctrl.t_switch) < T_BOUNDS[1]
+
+
+# ----------------------------------------------------------------------------- objective
+def test_default_objective_scores_the_untuned_design_as_its_term_count():
+    """The normalized objective: every scored term of the untuned design is 1, the limit
+    term (held to its own peaks) exactly 0, so its loss is the number of scored terms."""
+    robot, maneuver, _ = tiny_problem()
+    tuner = tn.Tuner(robot, maneuver, config())  # scored from tau, the end of the reference
+    scored = tn.active_terms(tuner.weights)
+    assert set(scored) == {"tracking", "elastic", "effort", "limit", "terminal"}
+    out = tuner.evaluate(tuner.init_params)
+    assert out["limit"] == 0.0
+    for name in ("tracking", "elastic", "effort", "terminal"):
+        np.testing.assert_allclose(out[name], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(out["loss"], len(scored) - 1, rtol=1e-12)  # limit scores 0
+    raw = tuner.untuned["terms"]
+    np.testing.assert_allclose(float(tuner.weights.elastic), 1 / raw["elastic"], rtol=1e-15)
+    # The limits are the untuned design's largest peaks over the evaluation batch.
+    assert np.all(np.asarray(tuner.weights.u_limit) == np.asarray(tuner.untuned["peak_u"]))
+
+
+def test_normalized_weights_leave_out_exact_terms():
+    w = tn.normalized_weights({"tracking": 1e-28, "elastic": 2.0, "effort": 4.0,
+                               "terminal": 0.5}, u_limit=1.0, t_from=5.0)
+    assert float(w.tracking) == 0.0 and float(w.elastic) == 0.5 and float(w.terminal) == 2.0
+    assert tn.active_terms(w) == ("elastic", "effort", "limit", "terminal")
+    with pytest.raises(ValueError, match="untuned elastic"):
+        tn.normalized_weights({"tracking": 1.0, "elastic": np.nan, "effort": 1.0,
+                               "terminal": 1.0}, u_limit=1.0, t_from=0.0)
+
+
+def test_lambda_e_is_tuned_only_with_initial_errors(runs):
+    robot, maneuver, _ = tiny_problem()
+    assert tn.has_initial_errors(robot, maneuver, SCATTER, 1)  # its zd0 is off the reference
+    on_ref = jf.Maneuver(maneuver.y0, maneuver.y_target, maneuver.tau)
+    assert not tn.has_initial_errors(robot, on_ref, SCATTER, 1)
+    assert tn.has_initial_errors(robot, on_ref, SCATTER, 2)  # scattered initial rates
+    assert not tn.has_initial_errors(robot, on_ref, jf.Scatter(rate_position=0.0,
+                                                              rate_angle=0.0), 8)
+    # The runs start off the reference: lambda_e is tuned and moves.
+    assert make_tuner().frozen == ()
+    assert float(runs["full"].params.log_lambda_e) != float(
+        make_tuner().init_params.log_lambda_e)
+
+
+def test_batches_are_the_monte_carlo_samples():
+    """Sample j >= 1 of the batch of step t is monte_carlo's sample t (B - 1) + j - 1."""
+    robot, maneuver, _ = tiny_problem()
+    ctrl = jf.paper_controller(robot, "composite", T_SWITCH)
+    mc = jf.monte_carlo(robot, ctrl, 6, maneuver=maneuver, seed=9, t_final=0.2, chunk=6,
+                        distribution=SCATTER, progress=False, save_tips=False, n_save=2)
+    tuner = make_tuner(seed=9, batch_size=3)
+    for step in (0, 1, 2):
+        batch = tuner.batch(step)
+        for j in (1, 2):
+            index = step * 2 + j - 1
+            for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x, j=j: x[j], batch)),
+                            jax.tree.leaves(jax.tree.map(lambda x, i=index: x[i],
+                                                         mc.samples))):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    nominal = jax.tree.map(lambda x: x[0], tuner.batch(1))
+    assert np.all(np.asarray(nominal.maneuver.y0) == np.asarray(maneuver.y0))
+    assert float(nominal.robot.EI[0]) == float(robot.EI[0])
+
+
+# ----------------------------------------------------------------------------- gains files
+def test_malformed_or_mismatched_gains_files_are_refused(runs, tmp_path):
+    robot = tiny_problem()[0]
+    good = tmp_path / "good.json"
+    tn.save_tuned(good, runs["full"].params)
+    data = json.loads(good.read_text())
+    cases = {
+        "not json": ("{", "not valid JSON"),
+        "list": ("[1, 2]", "JSON object"),
+        "stabilizer": (json.dumps({**data, "stabilizer": "pid"}), "stabilizer"),
+        "missing": (json.dumps({k: v for k, v in data.items() if k != "R_diag"}), "R_diag"),
+        "size": (json.dumps({**data, "Q_diag": data["Q_diag"][:-1]}), "Q_diag has shape"),
+        "negative": (json.dumps({**data, "lambda_e": -1.0}), "lambda_e"),
+    }
+    for name, (text, match) in cases.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.json"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=match) as err:
+            tn.load_tuned(path, robot)
+        assert "\n" not in str(err.value) and str(path) in str(err.value)
+    with pytest.raises(ValueError, match="is for the 'composite' stabilizer"):
+        tn.load_tuned(good, robot, stabilizer="velocity")
+    with pytest.raises(ValueError, match="cannot read"):
+        tn.load_tuned(tmp_path / "absent.json", robot)
+    with pytest.raises(ValueError, match="Q_diag has shape"):
+        tn.load_tuned(good, jf.Robot.paper())  # another robot's sizes

@@ -5,26 +5,32 @@ The loss of one maneuver is
     L = w_track ∫ |y - y_r|² dt                      (tracking error; m², rad²)
       + w_elastic ∫ ½ qᵀ K1 q dt                      (elastic energy of the links; J)
       + w_effort ∫ |u|² dt                            (control effort; N², (N m)²)
-      + w_limit ∫ Σ_k P(|u_k| - L_k) dt               (soft actuator limits)
+      + w_limit ∫ Σ_k P(|u_k| / L_k - 1 - δ) dt       (soft actuator limits)
       + w_terminal |x(t_f) - x*|²                     (final state error, x = (z, zd))
 
-The integrals run over ``[t_from, t_final]`` (``t_from = 0`` by default) and are
-computed inside the ODE (the running cost of :func:`jaxflex.simulate`), so ``L`` is a
-smooth function of every gain and of the switching time ``t_s``.
+The tracking, elastic and effort integrals run over the scored window
+``[t_from, t_final]``; the limit penalty runs over the whole horizon ``[0, t_final]``,
+because a peak anywhere in the maneuver breaks a limit. All integrals are computed
+inside the ODE (the running cost of :func:`jaxflex.simulate`), so ``L`` is a smooth
+function of every gain and of the switching time ``t_s``. A weight of 0 leaves its
+term out.
 
 The actuator-limit term replaces the peak ``max_t |u_k|`` (not smooth in the gains,
-and only seen at save points) by a penalty integrated in time. By default it is the
-squared hinge ``P(x) = max(x, 0)²``: exactly zero inside the limits, continuously
-differentiable, growing like the squared excess above them. With a softness
-``w_k = softness L_k > 0`` it is the smooth ``P(x) = (w_k softplus(x / w_k))²``, which
-tends to the hinge as ``w_k -> 0`` but charges ``(0.69 w_k)²`` at the limit itself: a
-design that only touches its limits (as the paper design does, when the limits are its
-own peaks) would pay a cost that no gain can remove.
+and only seen at save points) by a penalty of the RELATIVE excess integrated in time.
+By default it is the squared hinge ``P(x) = max(x, 0)²``: exactly zero inside the
+limits, continuously differentiable, growing like the squared excess above them. The
+tolerance ``δ = 1e-4`` (:data:`LIMIT_TOLERANCE`) absorbs the error of a measured peak
+used as a limit and the overshoot of the Runge-Kutta stages. The term is exactly 0
+only if no evaluation of the right-hand side (some 26,000 per maneuver, denser than
+any save grid) saw an input above its limit plus ``δ``, so the tuner uses
+``limit == 0`` as its feasibility test. With a softness ``s > 0`` it is the smooth
+``P(x) = (s softplus(x / s))²``, which tends to the hinge as ``s -> 0`` but charges
+``(0.69 s)²`` at the limit itself.
 
-Under nominal conditions (no initial error) the inverse phase ``[0, t_s]`` is fixed by
-the reference: tracking is exact and the effort and the vibration it excites do not
-depend on any gain except through ``t_s``. ``t_from`` lets the loss score only the
-stabilization, e.g. ``t_from = tau`` (the end of the reference).
+The default objective (:func:`normalized_weights`, which :class:`tuning.Tuner` uses
+unless given weights) divides each term by the untuned design's own value, so that
+the untuned design scores exactly the number of its non-zero terms and every term of
+the breakdown reads as a ratio to it.
 
 Every term is linear in its weight, so ``∂L/∂w_x`` is the unweighted term itself: the
 tuner reads the exact breakdown of the loss off the gradient it computes anyway
@@ -45,14 +51,19 @@ from jaxtyping import Array, Float
 import jaxflex as jf
 
 __all__ = [
+    "ACTIVE_FLOOR",
     "ADJOINTS",
+    "DEFAULT_LIMIT_WEIGHT",
+    "LIMIT_TOLERANCE",
     "LossWeights",
     "RunningCost",
     "SimOptions",
     "TERMS",
     "closed_loop_loss",
     "loss_terms",
+    "active_terms",
     "make_adjoint",
+    "normalized_weights",
     "peak_inputs",
     "running_cost",
     "simulate_with_loss",
@@ -75,46 +86,43 @@ def _is_concrete(x) -> bool:
 
 
 class LossWeights(eqx.Module):
-    """Weights of the closed-loop loss (module docstring) and the actuator limits.
+    """Weights of the closed-loop loss (module docstring), the scored window and the
+    actuator limits.
 
-    The defaults follow the paper's weighting of its LQR designs: unit weight on the
-    rigid output errors (the paper's ``Q = 1`` on ``y``), the links' vibration weighed
-    by its elastic energy (J) with unit weight, and a small effort weight that keeps the
-    gains from growing without bound (the paper's ``R = I`` is a design knob, not a
-    cost it reports). For the paper's composite design on the paper maneuver (20 s,
-    ``t_s = 5`` s) the unweighted integrals are: tracking 0.0029 (all after the
-    switch), elastic 0.206 before the switch and 7e-5 after, effort 2775 before and
-    0.012 after, terminal 6e-7. With the defaults the loss, 2.98, is thus dominated by
-    the inverse phase, which no gain changes on the nominal maneuver; use ``t_from``
-    (e.g. 5 s) to score the stabilization alone.
+    The raw defaults weigh every term by 1 in SI units (effort by 1e-3). They mix
+    quantities of very different sizes: for the paper's composite design on the paper
+    maneuver (20 s, ``t_s = 5`` s) the unweighted integrals over [5, 20] s are tracking
+    2.9e-3, elastic 8.6e-5, effort 1.7e-2 and terminal 6e-7. The tuner's default
+    objective is therefore :func:`normalized_weights`, not these.
 
     Attributes:
         tracking: weight of ``∫ |y - y_r|² dt``, 1/(m² s) (rad for angles). Default 1.
         elastic: weight of ``∫ ½ qᵀ K1 q dt``, 1/(J s). Default 1.
         effort: weight of ``∫ |u|² dt``, 1/(N² s). Default 1e-3.
-        limit: weight of the actuator-limit penalty, 1/(N² s). Default 100. The
-            penalty integrates the excess over time, so an input jump that lasts
-            about a millisecond (the stabilizer's kick at ``t_s``) weighs little:
-            holding such peaks to the limits takes a weight near 1e5
-            (benchmarks/RESULTS.md, the tuning section).
+        limit: weight of the actuator-limit penalty ``∫ Σ_k P(|u_k| / L_k - 1) dt``,
+            1/s. Default :data:`DEFAULT_LIMIT_WEIGHT`. The stabilizer's input jump at
+            ``t_s`` lasts a few milliseconds, so the weight must be large for such a
+            peak to count: 1e6 charges a 1% excess held for 2 ms with 0.2.
         terminal: weight of ``|x(t_f) - x*|²`` (positions and velocities), 1/m².
             Default 1.
         u_limit: actuator limits ``L_k`` on ``|u_k|``, N or N m, shape (m,) or scalar;
             ``inf`` (the default) switches the penalty off for that input.
-        limit_softness: ``0`` (default) for the squared hinge, or the softness
-            ``w_k = limit_softness * L_k`` of the softplus penalty, a fraction of each
-            limit in (0, 1].
-        t_from: the integrals start at this time, s (default 0).
+        limit_softness: ``0`` (default) for the squared hinge, or the softness ``s`` in
+            (0, 1] of the softplus penalty, in units of the relative excess.
+        t_from: the tracking, elastic and effort integrals start at this time, s
+            (default 0). The limit penalty always covers the whole horizon.
+
+    A weight of 0 leaves its term out of the loss.
 
     Raises:
-        ValueError: a weight that is not finite and > 0, a limit that is not > 0, a
+        ValueError: a weight that is not finite and >= 0, a limit that is not > 0, a
             softness outside [0, 1], or a negative ``t_from``.
     """
 
     tracking: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
     elastic: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
     effort: Float[Array, ""] = eqx.field(converter=_f64, default=1e-3)
-    limit: Float[Array, ""] = eqx.field(converter=_f64, default=100.0)
+    limit: Float[Array, ""] = eqx.field(converter=_f64, default=1e6)
     terminal: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
     u_limit: Float[Array, "*m"] = eqx.field(converter=_f64, default=np.inf)
     limit_softness: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
@@ -125,9 +133,10 @@ class LossWeights(eqx.Module):
             value = getattr(self, name)
             if np.ndim(value) != 0:
                 raise ValueError(f"LossWeights.{name} has shape {np.shape(value)}; expected ()")
-            if _is_concrete(value) and not (np.isfinite(value) and float(value) > 0):
+            if _is_concrete(value) and not (np.isfinite(value) and float(value) >= 0):
                 raise ValueError(
-                    f"LossWeights.{name} = {float(value)!r}; expected a finite weight > 0"
+                    f"LossWeights.{name} = {float(value)!r}; expected a finite weight >= 0 "
+                    "(0 leaves the term out)"
                 )
         if np.ndim(self.u_limit) > 1:
             raise ValueError(
@@ -145,7 +154,7 @@ class LossWeights(eqx.Module):
             if not (np.isfinite(s) and 0 <= s <= 1):
                 raise ValueError(
                     f"LossWeights.limit_softness = {s!r}; expected 0 (squared hinge) or a "
-                    "fraction in (0, 1]"
+                    "relative softness in (0, 1]"
                 )
         if _is_concrete(self.t_from):
             t = float(self.t_from)
@@ -180,14 +189,80 @@ class LossWeights(eqx.Module):
         }
 
 
+#: Default weight of the limit penalty, 1/s (see :class:`LossWeights`).
+DEFAULT_LIMIT_WEIGHT = 1e6
+
+#: A term whose untuned value is at most this (in its SI units) is not scored by
+#: :func:`normalized_weights`: exact tracking leaves round-off near 1e-28 m² s, which
+#: no gain can lower and which would make its ratio noise.
+ACTIVE_FLOOR = 1e-16
+
+
+def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
+                       limit_weight: float = DEFAULT_LIMIT_WEIGHT) -> LossWeights:
+    """The default objective: each term divided by the untuned design's own value.
+
+    Args:
+        untuned_terms: the untuned design's UNWEIGHTED terms ``tracking``, ``elastic``,
+            ``effort`` and ``terminal`` (the breakdown of a loss with unit weights,
+            e.g. :func:`loss_terms`), in SI units.
+        u_limit: actuator limits, N and N m (the untuned design's own peaks).
+        t_from: start of the scored window, s.
+        limit_weight: weight of the limit penalty, 1/s (not normalized: the untuned
+            design, held to its own peaks, pays 0).
+
+    Returns:
+        :class:`LossWeights` with ``w_x = 1 / untuned_x`` for every term above
+        :data:`ACTIVE_FLOOR` and ``w_x = 0`` (not scored) for the others. The untuned
+        design's loss is then the number of scored terms, and each term of any other
+        design is its ratio to the untuned one.
+    """
+    weights = {}
+    for name in TERMS:
+        if name == "limit":
+            continue
+        value = float(untuned_terms[name])
+        if not np.isfinite(value) or value < 0:
+            raise ValueError(
+                f"untuned {name} term = {value!r}; expected a finite value >= 0 (did the "
+                "untuned design fail to simulate?)"
+            )
+        weights[name] = 1.0 / value if value > ACTIVE_FLOOR else 0.0
+    return LossWeights(**weights, limit=limit_weight, u_limit=u_limit, t_from=t_from)
+
+
+def active_terms(weights: LossWeights) -> tuple[str, ...]:
+    """The terms that ``weights`` scores (non-zero weight; ``limit`` only with a finite
+    limit)."""
+    out = []
+    for name in TERMS:
+        w = float(getattr(weights, name))
+        if name == "limit":
+            w = w if np.any(np.isfinite(np.asarray(weights.u_limit))) else 0.0
+        if w > 0:
+            out.append(name)
+    return tuple(out)
+
+
+#: Relative excess over a limit that the penalty ignores. The penalty is integrated at
+#: every stage of every Runge-Kutta step, and a stage's state is an intermediate
+#: approximation that can overshoot the solution: measured, the inputs at the stages
+#: pass the solution's own peak by a few 1e-5 of it. With this tolerance the design
+#: whose peaks set the limits (:func:`peak_inputs`, accurate to ~1e-7 of the peak)
+#: pays exactly 0, and a limit term of exactly 0 means no input exceeded its limit by
+#: more than 1e-4 of it anywhere.
+LIMIT_TOLERANCE = 1e-4
+
+
 def _limit_penalty(u, u_limit, softness):
-    """``Σ_k P(|u_k| - L_k)`` (module docstring); 0 for an infinite limit."""
+    """``Σ_k P(|u_k| / L_k - 1 - LIMIT_TOLERANCE)`` (module docstring); 0 for an
+    infinite limit."""
     u_limit = jnp.broadcast_to(u_limit, u.shape)
     finite = jnp.isfinite(u_limit)
     L = jnp.where(finite, u_limit, 1.0)  # placeholders keep the masked branches finite
-    x = jnp.abs(u) - L
+    x = jnp.abs(u) / L - 1.0 - LIMIT_TOLERANCE
     soft = softness > 0
-    w = jnp.where(soft, softness, 1.0) * L
+    w = jnp.where(soft, softness, 1.0)
     excess = jnp.where(soft, w * jax.nn.softplus(x / w), jnp.maximum(x, 0.0))
     return jnp.sum(jnp.where(finite, excess**2, 0.0))
 
@@ -220,8 +295,8 @@ class RunningCost(eqx.Module):
     def __call__(self, t, z, zd, u, y_ref):
         w = self.weights
         r = self.rates(z, zd, u, y_ref)
-        rate = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2] + w.limit * r[3]
-        return jnp.where(t >= w.t_from, rate, 0.0)
+        scored = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2]
+        return jnp.where(t >= w.t_from, scored, 0.0) + w.limit * r[3]
 
 
 def running_cost(weights: LossWeights, robot: jf.Robot) -> RunningCost:
@@ -380,23 +455,40 @@ def loss_terms(params, robot, maneuver, weights: LossWeights, stabilizer: str,
 
 
 def peak_inputs(robot: jf.Robot, maneuver: jf.Maneuver, controller, t_final: float, *,
-                n_save: int = 20001, **simulate_kwargs):
-    """Peak ``|u_k|`` of one run, measured on a dense grid plus the instant after the switch.
+                n_save: int = 20001, refine: int = 1000, **simulate_kwargs):
+    """Peak ``|u_k|`` of one run, located on a dense grid and refined around each peak.
 
     The stabilizer's inputs jump at ``t_s`` (the LQR's kick) and can peak within a few
     ms of it: the paper robot's composite loop has a mode near 190 Hz, and the peak of
-    its first link actuator is 0.208 N m at ``t_s + 2.5`` ms, against 0.126 on a 5 ms
-    grid. The save times are ``n_save`` equally spaced points (default 20001: 0.5 ms
-    over 10 s; converged to 1e-4 there) plus ``t_s + 1e-9`` s.
-    Use it to set :class:`LossWeights` limits from a reference design (otherwise that
-    design pays the penalty for its own, unseen, peaks).
+    its first link actuator is 0.2035 N m at ``t_s + 2.5`` ms, against 0.126 on a 5 ms
+    grid. The first pass saves ``n_save`` equally spaced points (default 20001: 1 ms
+    over 20 s) plus ``t_s + 1e-9`` s. The second pass, with the same number of save
+    times (so the same compiled program), puts ``refine`` points in the two grid
+    intervals around each input's peak, which brings the peak to ~1e-7 of its value:
+    the untuned design, held to its own peaks, then pays a limit penalty below 1e-13.
+
+    Use it to set :class:`LossWeights` limits from a reference design.
 
     Returns:
-        ``(peaks, trajectory)``: peaks (m,) in N and N m, and the :class:`jaxflex.Trajectory`.
+        ``(peaks, trajectory)``: peaks (m,) in N and N m, and the first pass's
+        :class:`jaxflex.Trajectory`.
     """
-    ts = np.linspace(0.0, float(t_final), int(n_save))
+    tf = float(t_final)
     t_s = controller.switch_time() if hasattr(controller, "switch_time") else None
-    extra = float(t_final) if t_s is None else min(float(t_s) + 1e-9, float(t_final))
-    ts = np.sort(np.append(ts, extra))
+    extra = tf if t_s is None else min(float(t_s) + 1e-9, tf)
+    ts = np.sort(np.append(np.linspace(0.0, tf, int(n_save)), extra))
     traj = jf.simulate(robot, maneuver, controller, t_final, ts=ts, **simulate_kwargs)
-    return np.max(np.abs(np.asarray(traj.u)), axis=0), traj
+    u = np.abs(np.asarray(traj.u))
+    peaks = u.max(axis=0)
+    m = u.shape[1]
+    n_uniform = ts.size - m * int(refine) - 1
+    if refine > 0 and n_uniform >= 2:
+        windows = []
+        for k in range(m):
+            i = int(np.argmax(u[:, k]))
+            lo, hi = ts[max(i - 1, 0)], ts[min(i + 1, ts.size - 1)]
+            windows.append(np.linspace(lo, hi, int(refine)))
+        ts2 = np.sort(np.concatenate([np.linspace(0.0, tf, n_uniform), [extra], *windows]))
+        fine = jf.simulate(robot, maneuver, controller, t_final, ts=ts2, **simulate_kwargs)
+        peaks = np.maximum(peaks, np.abs(np.asarray(fine.u)).max(axis=0))
+    return peaks, traj

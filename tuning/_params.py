@@ -247,22 +247,57 @@ def save_tuned(path: str | os.PathLike, params: TunableParams, **extra) -> None:
         f.write("\n")
 
 
-def load_tuned(path: str | os.PathLike, robot: jf.Robot) -> jf.PaperController:
-    """The controller described by a ``tuned.json`` (other gains: the paper's).
+def load_tuned(path: str | os.PathLike, robot: jf.Robot,
+               stabilizer: str | None = None) -> jf.PaperController:
+    """The controller described by a gains file (``tuned.json``; other gains: the paper's).
+
+    Args:
+        path: the file (written by :func:`save_tuned`, ``jaxflex tune`` or the explorer).
+        robot: the robot the gains are for (their sizes must fit it).
+        stabilizer: if given, the stabilizer the file must be for.
 
     Raises:
-        ValueError: an unknown stabilizer, a missing entry or a size that does not fit
-            ``robot``.
+        ValueError: (one line, naming the file) unreadable or malformed JSON, an unknown
+            or unexpected stabilizer, a missing entry, a size that does not fit
+            ``robot``, or a gain that is not finite and > 0.
     """
-    with open(path) as f:
-        data = json.load(f)
+    where = str(path)
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except OSError as err:
+        raise ValueError(f"gains file {where}: cannot read it ({err.strerror})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"gains file {where}: not valid JSON ({err.msg}, line {err.lineno})"
+                         ) from None
+    if not isinstance(data, dict):
+        raise ValueError(f"gains file {where}: expected a JSON object with the gains")
     stab = data.get("stabilizer")
-    check_stabilizer(stab)
+    if stab not in TUNABLE_STABILIZERS:
+        raise ValueError(f"gains file {where}: stabilizer = {stab!r}; expected one of "
+                         f"{TUNABLE_STABILIZERS}")
+    if stabilizer is not None and stab != stabilizer:
+        raise ValueError(f"gains file {where} is for the {stab!r} stabilizer; expected "
+                         f"{stabilizer!r}")
+    base = jf.paper_controller(robot, stab)
     kwargs = {}
     for k in GROUPS[stab]:
         name = _JSON_NAMES[k]
         if name not in data:
-            raise ValueError(f"{path}: missing {name!r} for stabilizer {stab!r}")
-        kwargs[k] = data[name]
+            raise ValueError(f"gains file {where}: missing {name!r} for stabilizer {stab!r}")
+        try:
+            value = np.asarray(data[name], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"gains file {where}: {name} = {data[name]!r}; expected numbers"
+                             ) from None
+        want = np.shape(np.diag(np.asarray(getattr(base, k)))) if k in ("Q", "R", "Q_f",
+                                                                       "R_f") else ()
+        if value.shape != want:
+            raise ValueError(f"gains file {where}: {name} has shape {value.shape}; the robot "
+                             f"({robot.label}) needs {want}")
+        if not np.all(np.isfinite(value)) or np.any(value <= 0):
+            raise ValueError(f"gains file {where}: {name} = {value.tolist()}; expected finite "
+                             "values > 0")
+        kwargs[k] = value.tolist() if value.ndim else float(value)
     t_switch = kwargs.pop("t_switch")
     return jf.paper_controller(robot, stab, t_switch, **kwargs)

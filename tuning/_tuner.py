@@ -1,12 +1,23 @@
 """Gradient-based tuning of the paper controller's gains with optax.
 
-Each step samples a batch of maneuvers (sample 0 is always the nominal robot and
-maneuver; samples 1..B-1 perturb the masses and EI, the start of the maneuver and
-the initial deflections and velocities), evaluates the mean closed-loop loss of the
-batch and its gradient with one ``jax.vmap`` of the single-sample loss, and applies
-one optax update. An update whose loss or gradient is not finite (a sample whose
-simulation failed, a NaN) is skipped: the parameters and optimizer state stay as
-they were, the count goes up and a log line says so.
+Each step evaluates the mean closed-loop loss of a batch of maneuvers and its
+gradient with one ``jax.vmap`` of the single-sample loss, and applies one optax
+update. Sample 0 of every batch is the nominal robot and maneuver; samples 1..B-1
+come from the same perturbation model as :func:`jaxflex.monte_carlo`
+(:class:`jaxflex.Scatter`, initial errors, masses, EI and payload), drawn with the
+same keys: the sample of index ``i`` is ``scatter.sample(fold_in(key(seed), i), ...)``,
+exactly the ``i``-th sample of ``jaxflex.monte_carlo(..., seed=seed)``. Step ``t``
+(from 0) uses the indices ``t (B - 1) .. (t + 1) (B - 1) - 1``, so a run walks
+through one Monte Carlo stream and never sees the same perturbed sample twice; a
+held-out set drawn with another seed (:func:`tuning.holdout`) is new to it.
+
+An update whose loss or gradient is not finite (a sample whose simulation failed, a
+NaN) is skipped: the parameters and optimizer state stay as they were, the count goes
+up and a log line says so.
+
+The result of a run is the last iterate whose scored runs kept every input within
+its limits (limit term exactly 0, see :mod:`tuning._loss`); with the deterministic
+loss of a batch of 1 it is the lowest-loss such iterate.
 
 Note on parameter uncertainty: jaxflex's controllers are computed from the robot
 being simulated, so a perturbed sample perturbs the plant and the controller's model
@@ -32,150 +43,93 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Float
 
 import jaxflex as jf
 
 from ._checkpoint import load_checkpoint, save_checkpoint
-from ._loss import TERMS, LossWeights, SimOptions, closed_loop_loss, terms_from_weight_gradient
+from ._holdout import draw_samples
+from ._loss import (
+    DEFAULT_LIMIT_WEIGHT,
+    TERMS,
+    LossWeights,
+    SimOptions,
+    closed_loop_loss,
+    normalized_weights,
+    peak_inputs,
+    terms_from_weight_gradient,
+)
 from ._params import TunableParams, check_stabilizer
-
-__all__ = [
-    "Batch",
-    "TuneConfig",
-    "TuneResult",
-    "Tuner",
-    "Uncertainty",
-    "batch_loss",
-    "batch_value",
-    "batch_value_and_grad",
-    "default_optimizer",
-    "perturb",
-    "sample_batch",
-    "scale_by_group",
-    "tune",
-]
 
 logger = logging.getLogger("tuning")
 
 #: Columns of the history (history.csv), in order.
-HISTORY_COLUMNS = ("step", "loss", "loss_nominal", *TERMS, "grad_norm", "t_switch", "n_failed",
-                   "skipped", "time_s")
+HISTORY_COLUMNS = ("step", "loss", "loss_nominal", *TERMS, "feasible", "grad_norm", "t_switch",
+                   "n_failed", "skipped", "time_s")
 
 
-@dataclasses.dataclass(frozen=True)
-class Uncertainty:
-    """How the perturbed samples (1..B-1) of a batch are drawn.
+def draw_batch(robot: jf.Robot, maneuver: jf.Maneuver, size: int, *, seed: int = 0,
+               first_index: int = 0, scatter: jf.Scatter | None = None) -> jf.Sample:
+    """A batch of ``size`` samples: sample 0 nominal, then Monte Carlo samples.
 
-    Attributes:
-        mass: relative half-range of the masses: platform mass (its inertia scales with
-            it), each link mass and the payload are multiplied by independent factors
-            uniform in ``[1 - mass, 1 + mass]``. Default 0.2 (±20%).
-        EI: relative half-range of each link's bending stiffness. Default 0.2.
-        y0: standard deviation of an offset added to the maneuver's initial outputs
-            (m, rad): the maneuver starts elsewhere and the reference with it.
-            Default 0.
-        q0: standard deviation of the initial modal coordinates, m. Default 2e-3
-            (tip deflections of about 4 mm).
-        zd0: standard deviation of the initial velocities of the rigid coordinates
-            (m/s, rad/s). Default 1e-2.
+    Sample ``j >= 1`` is the sample of index ``first_index + j - 1`` of
+    ``jaxflex.monte_carlo(robot, ..., seed=seed, distribution=scatter)``: the same key
+    ``fold_in(key(seed), index)`` and the same :class:`jaxflex.Scatter`.
+
+    Returns:
+        a :class:`jaxflex.Sample` whose leaves carry a leading axis (size,).
+
+    Raises:
+        ValueError: ``size`` < 1, a negative ``first_index`` or a bad seed.
     """
-
-    mass: float = 0.2
-    EI: float = 0.2
-    y0: float = 0.0
-    q0: float = 2e-3
-    zd0: float = 1e-2
-
-    def __post_init__(self):
-        for name in ("mass", "EI"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and 0 <= v < 1):
-                raise ValueError(f"Uncertainty.{name} = {v!r}; expected 0 <= {name} < 1")
-        for name in ("y0", "q0", "zd0"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"Uncertainty.{name} = {v!r}; expected a standard deviation >= 0")
-
-
-class Batch(eqx.Module):
-    """Perturbations of a batch of B samples (leading axis B; sample 0 is nominal).
-
-    Attributes:
-        platform_mass, link_mass, payload_mass, EI: multiplicative factors, (B,),
-            (B, N), (B,), (B, N).
-        dy0: offsets of the initial outputs, (B, p). q0: initial modal coordinates
-            added to the maneuver's, (B, nq). zd0: initial velocities added, (B, n).
-    """
-
-    platform_mass: Float[Array, " B"]
-    link_mass: Float[Array, "B N"]
-    payload_mass: Float[Array, " B"]
-    EI: Float[Array, "B N"]
-    dy0: Float[Array, "B p"]
-    q0: Float[Array, "B nq"]
-    zd0: Float[Array, "B n"]
-
-    @property
-    def size(self) -> int:
-        return int(np.shape(self.platform_mass)[0])
-
-
-def sample_batch(key, robot: jf.Robot, uncertainty: Uncertainty, size: int) -> Batch:
-    """Draw a :class:`Batch` of ``size`` samples; sample 0 is the nominal one."""
     if not isinstance(size, (int, np.integer)) or size < 1:
         raise ValueError(f"batch size = {size!r}; expected an integer >= 1 (an empty batch "
                          "has no loss)")
-    N, p, n, nq = robot.n_links, robot.p, robot.n, robot.nq
-    k = jax.random.split(key, 7)
-    u = uncertainty
-
-    def factor(kk, shape, half):
-        return 1.0 + half * jax.random.uniform(kk, shape, jnp.float64, -1.0, 1.0)
-
-    def normal(kk, shape, std):
-        return std * jax.random.normal(kk, shape, jnp.float64)
-
-    nominal = jnp.arange(size) == 0
-
-    def fix(x, value):
-        mask = nominal.reshape((size,) + (1,) * (x.ndim - 1))
-        return jnp.where(mask, value, x)
-
-    zd0 = normal(k[6], (size, n), u.zd0) * (jnp.arange(n) < p)  # rigid velocities only
-    return Batch(
-        platform_mass=fix(factor(k[0], (size,), u.mass), 1.0),
-        link_mass=fix(factor(k[1], (size, N), u.mass), 1.0),
-        payload_mass=fix(factor(k[2], (size,), u.mass), 1.0),
-        EI=fix(factor(k[3], (size, N), u.EI), 1.0),
-        dy0=fix(normal(k[4], (size, p), u.y0), 0.0),
-        q0=fix(normal(k[5], (size, nq), u.q0), 0.0),
-        zd0=fix(zd0, 0.0),
-    )
+    if not isinstance(first_index, (int, np.integer)) or first_index < 0:
+        raise ValueError(f"first_index = {first_index!r}; expected an integer >= 0")
+    _check_seed(seed)
+    nominal = jf.Scatter.none().sample(jax.random.key(0), robot, maneuver)
+    stack = jax.tree.map(lambda x: x[None], nominal)
+    if size > 1:
+        drawn = draw_samples(robot, maneuver, first_index + np.arange(size - 1), seed=seed,
+                             scatter=scatter)
+        stack = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), stack, drawn)
+    return stack
 
 
-def perturb(robot: jf.Robot, maneuver: jf.Maneuver, sample: Batch):
-    """The robot and maneuver of one sample (unbatched leaves) of a :class:`Batch`."""
-    f = sample.platform_mass
-    robot = eqx.tree_at(
-        lambda r: (r.platform_mass, r.platform_inertia, r.link_mass, r.payload_mass, r.EI),
-        robot,
-        (robot.platform_mass * f, robot.platform_inertia * f, robot.link_mass * sample.link_mass,
-         robot.payload_mass * sample.payload_mass, robot.EI * sample.EI),
-    )
-    q0 = sample.q0 if maneuver.q0 is None else maneuver.q0 + sample.q0
-    zd0 = sample.zd0 if maneuver.zd0 is None else maneuver.zd0 + sample.zd0
-    maneuver = jf.Maneuver(maneuver.y0 + sample.dy0, maneuver.y_target, maneuver.tau, q0, zd0)
-    return robot, maneuver
+def _check_seed(seed) -> None:
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not (
+        0 <= seed < 2**32
+    ):
+        raise ValueError(f"seed = {seed!r}; expected an integer in [0, 2**32)")
 
 
-def batch_loss(params_and_weights, batch: Batch, robot: jf.Robot, maneuver: jf.Maneuver,
-               options: SimOptions):
+def has_initial_errors(robot: jf.Robot, maneuver: jf.Maneuver, scatter: jf.Scatter | None,
+                       batch_size: int) -> bool:
+    """Whether some sample starts off its reference, so that ``lambda_e`` matters.
+
+    The inverse controller tracks exactly from a start on the reference, whatever
+    ``lambda_e``: its gradient is then exactly zero. A start is off the reference when
+    the rigid initial velocities are not the reference's (zero): the nominal
+    maneuver's ``zd0``, or a scatter of the initial rates. (A scattered ``y0`` moves the
+    reference's start with it, and the modal coordinates are not outputs.)
+    """
+    zd0 = np.zeros(robot.n) if maneuver.zd0 is None else np.asarray(maneuver.zd0)
+    if np.any(zd0[: robot.p] != 0):
+        return True
+    if batch_size < 2:
+        return False
+    scatter = jf.Scatter() if scatter is None else scatter
+    return float(scatter.rate_position) > 0 or float(scatter.rate_angle) > 0
+
+
+def batch_loss(params_and_weights, batch: jf.Sample, options: SimOptions):
     """Mean closed-loop loss over a batch, ``jax.vmap`` of :func:`closed_loop_loss`.
 
     Args:
         params_and_weights: ``(params, weights)`` (both differentiated by the tuner:
             the weights' gradient is the breakdown of the loss into its terms).
+        batch: a :class:`jaxflex.Sample` with a leading batch axis (:func:`draw_batch`).
+        options: how each simulation runs.
 
     Returns:
         ``(loss, aux)``; ``aux`` has the per-sample ``losses`` (B,), ``peak_u`` (B, m)
@@ -184,23 +138,21 @@ def batch_loss(params_and_weights, batch: Batch, robot: jf.Robot, maneuver: jf.M
     params, weights = params_and_weights
 
     def one(sample, prepared=None):
-        r, m = perturb(robot, maneuver, sample)
-        return closed_loop_loss(params, r, m, weights, params.stabilizer, options, prepared)
+        return closed_loop_loss(params, sample.robot, sample.maneuver, weights,
+                                params.stabilizer, options, prepared)
 
     def gains(sample):
-        r, m = perturb(robot, maneuver, sample)
-        return params.to_controller(r).prepare(r, m)
+        return params.to_controller(sample.robot).prepare(sample.robot, sample.maneuver)
 
     if jax.tree.leaves(batch)[0].shape[0] == 1:
         # One sample (the nominal maneuver): no vmap. A vmapped adaptive solve carries
         # a batch axis through every while-loop iteration (masking, selects), which
-        # measured about 2.5x the cost of the unbatched solve in the reverse pass.
+        # costs about 2.5x the unbatched solve in the reverse pass.
         losses, terms = jax.tree.map(lambda x: x[None],
                                      one(jax.tree.map(lambda x: x[0], batch)))
     else:
-        # The LQR gains one sample at a time, then the vmapped simulations: a vmapped
-        # LQR makes batched LAPACK calls, which jaxlib 0.10 can deadlock on a small
-        # CPU (jaxflex/_linalg.py). lax.map is differentiated like any scan.
+        # The LQR gains one sample at a time, then the vmapped simulations (a vmapped
+        # LQR makes batched LAPACK calls: jaxflex/_linalg.py).
         losses, terms = jax.vmap(one)(batch, jax.lax.map(gains, batch))
     aux = {"losses": losses, "peak_u": terms["peak_u"], "status": terms["status"]}
     return jnp.mean(losses), aux
@@ -238,14 +190,20 @@ def scale_by_group(scales: dict[str, float]) -> optax.GradientTransformation:
 
 
 def default_optimizer(learning_rate: float, switch_scale: float = 0.1):
-    """Adam, with the steps of the switching time's logit scaled by ``switch_scale``.
+    """Adam on the gradient's direction, with the switching time's steps scaled.
 
-    Adam moves every parameter by about ``learning_rate`` per step whatever its
-    gradient. For the log-gains that is a relative change of the gain; for the logit
-    ``s`` of ``t_s`` it is ``0.25 (t_hi - t_lo) learning_rate`` s, e.g. 0.1 s per step
-    at 0.05 and a 9 s range: too coarse for a loss whose inputs jump at ``t_s``.
+    The gradient is first divided by its norm. A step that crosses an actuator limit
+    meets the penalty's gradient, orders of magnitude above the rest of the loss's;
+    Adam would carry that spike in its second moment for hundreds of steps and all
+    but stop. On the unit direction Adam's moments stay on one scale.
+
+    Adam then moves every parameter by about ``learning_rate`` per step. For the
+    log-gains that is a relative change of the gain; for the logit ``s`` of ``t_s`` it
+    is ``0.25 (t_hi - t_lo) learning_rate`` s, e.g. 0.1 s per step at 0.05 and a 9 s
+    range: too coarse for a loss whose inputs jump at ``t_s``, hence ``switch_scale``.
     """
-    return optax.chain(optax.adam(learning_rate),
+    return optax.chain(optax.normalize_by_update_norm(scale_factor=1.0),
+                       optax.adam(learning_rate),
                        scale_by_group({"switch_logit": switch_scale}))
 
 
@@ -253,6 +211,33 @@ def default_optimizer(learning_rate: float, switch_scale: float = 0.1):
 def _apply_update(optimizer, grads, opt_state, params):
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return eqx.apply_updates(params, updates), opt_state
+
+
+def _freeze(params: TunableParams, frozen: tuple[str, ...]) -> TunableParams:
+    """``params`` with the groups in ``frozen`` cut from the gradient."""
+    if "lambda_e" in frozen:
+        params = eqx.tree_at(lambda p: p.log_lambda_e, params,
+                             jax.lax.stop_gradient(params.log_lambda_e))
+    return params
+
+
+@eqx.filter_jit
+def _line_search_step(optimizer, params, opt_state, batch, weights, options, frozen):
+    """One step of an optimizer with a line search (``optax.lbfgs``): the loss and its
+    gradient come from the line search's state where it has them."""
+
+    def f(p):
+        return batch_loss((_freeze(p, frozen), weights), batch, options)[0]
+
+    value, grads = optax.value_and_grad_from_state(f)(params, state=opt_state)
+    updates, opt_state = optimizer.update(grads, opt_state, params, value=value, grad=grads,
+                                          value_fn=f)
+    return eqx.apply_updates(params, updates), opt_state, value, grads
+
+
+#: Optimizers :class:`TuneConfig` names (any other optax transformation can be passed
+#: to :class:`Tuner` directly).
+OPTIMIZERS = ("adam", "lbfgs")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,17 +252,19 @@ class TuneConfig:
             ``(0.05, 0.95) * t_final``.
         batch_size: samples per step (1 = the nominal maneuver only). A batch > 1
             solves its LQR gains one sample at a time (``jax.lax.map``) and
-            ``jax.vmap``-s the simulations (no batched LAPACK call, which jaxlib 0.10
-            can deadlock on a small CPU: jaxflex/_linalg.py).
-        uncertainty: how samples 1..B-1 are perturbed (:class:`Uncertainty`).
-        seed: seed of the batch sampling.
+            ``jax.vmap``-s the simulations.
+        scatter: the perturbation model of samples 1..B-1, the one
+            :func:`jaxflex.monte_carlo` uses (default ``jaxflex.Scatter()``).
+        seed: seed of the Monte Carlo stream the batches are drawn from.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
             the log-gains (0.05 = about 5% per step).
         switch_lr_scale: factor on the steps of the switching time's logit in the
             default optimizer (:func:`default_optimizer`). Default 0.1.
         checkpoint_every: write a checkpoint every this many steps (and at the end).
-        optimizer_name: a label of the optimizer, part of the fingerprint (give one
-            when passing your own optax transformation).
+        optimizer_name: ``"adam"`` (the default optimizer) or ``"lbfgs"``
+            (``optax.lbfgs`` with its zoom line search; for the deterministic loss of a
+            batch of 1), used when :class:`Tuner` gets no optimizer; otherwise a label
+            of the optimizer passed, part of the fingerprint.
     """
 
     stabilizer: str = "composite"
@@ -285,7 +272,7 @@ class TuneConfig:
     t_switch: float = 5.0
     t_bounds: tuple[float, float] | None = None
     batch_size: int = 1
-    uncertainty: Uncertainty = Uncertainty()
+    scatter: jf.Scatter | None = None
     seed: int = 0
     learning_rate: float = 0.05
     switch_lr_scale: float = 0.1
@@ -309,10 +296,11 @@ class TuneConfig:
             raise ValueError(
                 f"checkpoint_every = {self.checkpoint_every!r}; expected an integer >= 1"
             )
-        if not isinstance(self.seed, (int, np.integer)):
-            raise ValueError(f"seed = {self.seed!r}; expected an integer")
-        if not isinstance(self.uncertainty, Uncertainty):
-            raise ValueError(f"uncertainty = {self.uncertainty!r}; expected a tuning.Uncertainty")
+        _check_seed(self.seed)
+        if self.scatter is not None and not isinstance(self.scatter, jf.Scatter):
+            raise ValueError(f"scatter = {self.scatter!r}; expected a jaxflex.Scatter or None")
+        if not isinstance(self.optimizer_name, str) or not self.optimizer_name:
+            raise ValueError(f"optimizer_name = {self.optimizer_name!r}; expected a label")
 
     @property
     def bounds(self) -> tuple[float, float]:
@@ -321,9 +309,17 @@ class TuneConfig:
         tf = self.options.t_final
         return (0.05 * tf, 0.95 * tf)
 
+    @property
+    def distribution(self) -> jf.Scatter:
+        """The scatter of the perturbed samples (``jaxflex.Scatter()`` by default)."""
+        return jf.Scatter() if self.scatter is None else self.scatter
+
     def as_dict(self) -> dict:
-        d = dataclasses.asdict(self)
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["options"] = dataclasses.asdict(self.options)
         d["t_bounds"] = list(self.bounds)
+        d["scatter"] = {k: float(getattr(self.distribution, k))
+                        for k in self.distribution.__dataclass_fields__}
         return d
 
 
@@ -332,11 +328,14 @@ class TuneResult:
     """The outcome of :meth:`Tuner.run`.
 
     Attributes:
-        params: the tuned :class:`TunableParams`.
+        params: the tuned :class:`TunableParams` (the selected iterate: module
+            docstring).
         controller: the tuned :class:`jaxflex.PaperController` (nominal robot).
         history: one dict per step (columns :data:`HISTORY_COLUMNS`).
         n_skipped: updates skipped for a non-finite loss or gradient.
         step: steps done (including those before a resume).
+        selected_step: the step whose parameters are ``params`` (0 = the start).
+        final_params: the last iterate, feasible or not.
     """
 
     params: TunableParams
@@ -344,10 +343,17 @@ class TuneResult:
     history: list
     n_skipped: int
     step: int
+    selected_step: int
+    final_params: TunableParams
 
 
 def _leaves_json(tree):
     return [np.asarray(x).tolist() for x in jax.tree.leaves(tree)]
+
+
+def _unit_weights(weights: LossWeights) -> LossWeights:
+    """Unit weights (every term scored as it is) with ``weights``'s window and limits."""
+    return weights.replace(tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
 
 
 class Tuner:
@@ -357,22 +363,34 @@ class Tuner:
         robot: the nominal robot.
         maneuver: the nominal maneuver.
         config: a :class:`TuneConfig`.
-        weights: the :class:`LossWeights` (default: the documented defaults).
-        optimizer: any ``optax.GradientTransformation``; default
-            :func:`default_optimizer` (Adam, ``config.learning_rate``, the switching
-            time's steps scaled by ``config.switch_lr_scale``).
+        weights: the :class:`LossWeights`; default: the normalized objective
+            (:meth:`default_weights`), which simulates the untuned design first.
+        optimizer: any ``optax.GradientTransformation``; default Adam
+            (:func:`default_optimizer`) or, with ``config.optimizer_name = "lbfgs"``,
+            ``optax.lbfgs()``.
         init: the starting gains: a :class:`TunableParams`, a
             :class:`jaxflex.PaperController`, or ``None`` for the paper's gains with
             ``t_switch = config.t_switch``.
+        t_from: start of the default objective's scored window, s (default: the end of
+            the reference, ``maneuver.tau``). Only with ``weights=None``.
+        limit_weight: weight of the default objective's limit penalty, 1/s. Only with
+            ``weights=None``.
+        limits: whether the default objective holds the inputs to the untuned
+            design's peaks (else no limit). Only with ``weights=None``.
+        line_search: whether ``optimizer`` is a line-search method whose ``update``
+            takes ``value``, ``grad`` and ``value_fn`` (``optax.lbfgs``); default: when
+            ``config.optimizer_name == "lbfgs"``.
 
     Raises:
-        ValueError: unknown stabilizer, non-positive weights, an empty batch, sizes that
+        ValueError: unknown stabilizer, negative weights, an empty batch, sizes that
             do not fit the robot, or ``t_switch`` outside ``t_bounds``.
     """
 
     def __init__(self, robot: jf.Robot, maneuver: jf.Maneuver, config: TuneConfig = TuneConfig(),
                  *, weights: LossWeights | None = None,
-                 optimizer: optax.GradientTransformation | None = None, init=None):
+                 optimizer: optax.GradientTransformation | None = None, init=None,
+                 t_from: float | None = None, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
+                 limits: bool = True, line_search: bool | None = None):
         if not isinstance(robot, jf.Robot):
             raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
         if not isinstance(maneuver, jf.Maneuver):
@@ -380,12 +398,28 @@ class Tuner:
         if not isinstance(config, TuneConfig):
             raise ValueError(f"config = {config!r}; expected a tuning.TuneConfig")
         maneuver.check(robot)
-        weights = LossWeights() if weights is None else weights
-        if not isinstance(weights, LossWeights):
-            raise ValueError(f"weights = {weights!r}; expected a tuning.LossWeights")
-        weights.check(robot)
+        if weights is not None and not isinstance(weights, LossWeights):
+            raise ValueError(f"weights = {weights!r}; expected a tuning.LossWeights or None")
+        if weights is not None:
+            weights.check(robot)
+        t_from = float(maneuver.tau) if t_from is None else t_from
+        if not (np.isfinite(t_from) and 0 <= t_from < config.options.t_final):
+            raise ValueError(
+                f"t_from = {t_from!r} s; expected 0 <= t_from < t_final = "
+                f"{config.options.t_final} s"
+            )
+        if not (np.isfinite(limit_weight) and limit_weight >= 0):
+            raise ValueError(f"limit_weight = {limit_weight!r}; expected a finite weight >= 0")
         if optimizer is None:
-            optimizer = default_optimizer(config.learning_rate, config.switch_lr_scale)
+            if config.optimizer_name == "lbfgs":
+                optimizer = optax.lbfgs()
+            elif config.optimizer_name == "adam":
+                optimizer = default_optimizer(config.learning_rate, config.switch_lr_scale)
+            else:
+                raise ValueError(
+                    f"config.optimizer_name = {config.optimizer_name!r} with no optimizer "
+                    f"given; expected one of {OPTIMIZERS}, or pass optimizer="
+                )
         if not isinstance(optimizer, optax.GradientTransformation):
             raise ValueError(f"optimizer = {optimizer!r}; expected an optax.GradientTransformation")
         if init is None:
@@ -401,19 +435,75 @@ class Tuner:
             )
         init.check(robot)
         self.robot, self.maneuver, self.config = robot, maneuver, config
-        self.weights, self.optimizer, self.init_params = weights, optimizer, init
+        self.optimizer, self.init_params = optimizer, init
         self.options = config.options
+        self.line_search = (config.optimizer_name == "lbfgs") if line_search is None else bool(
+            line_search)
+        #: Parameter groups cut from the gradient: ``lambda_e`` when no sample starts
+        #: off its reference (its gradient is then exactly zero).
+        self.frozen = () if has_initial_errors(robot, maneuver, config.scatter,
+                                               config.batch_size) else ("lambda_e",)
+        self.untuned = None  # the untuned design's peaks and terms (default objective)
+        if weights is None:
+            weights = self.default_weights(t_from=t_from, limit_weight=limit_weight,
+                                           limits=limits)
+        self.weights = weights
         self.reset()
+
+    # ------------------------------------------------------------ objective
+    def evaluation_batch(self) -> jf.Sample:
+        """The batch on which :meth:`evaluate` scores parameters and the default
+        objective is normalized: step 0's batch (sample 0 nominal)."""
+        return self.batch(0)
+
+    def batch(self, step: int) -> jf.Sample:
+        """The batch of step ``step`` (0-based; see the module docstring)."""
+        b = self.config.batch_size
+        return draw_batch(self.robot, self.maneuver, b, seed=self.config.seed,
+                          first_index=step * (b - 1), scatter=self.config.scatter)
+
+    def default_weights(self, *, t_from: float, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
+                        limits: bool = True) -> LossWeights:
+        """The default objective (:func:`tuning.normalized_weights`) of this problem.
+
+        It simulates the untuned design (``init``) on every sample of
+        :meth:`evaluation_batch`: its peak inputs (:func:`tuning.peak_inputs`) give the
+        limits (the largest over the samples), and its terms over ``[t_from,
+        t_final]`` the normalization. The untuned design's loss on that batch is then
+        the number of scored terms (its limit term is 0). Stored in ``self.untuned``.
+        With ``limits=False`` there is no limit (and no peak to measure).
+        """
+        batch = self.evaluation_batch()
+        opts = self.options
+        peaks = [np.full(self.robot.m, np.inf)]
+        for i in range(self.config.batch_size if limits else 0):
+            sample = jax.tree.map(lambda x, i=i: x[i], batch)
+            controller = self.init_params.to_controller(sample.robot)
+            p, _ = peak_inputs(sample.robot, sample.maneuver, controller, opts.t_final,
+                               rtol=opts.rtol, atol=opts.atol, max_steps=opts.max_steps)
+            peaks.append(p)
+        u_limit = np.max(np.stack(peaks[1:] or peaks), axis=0)
+        if limits and not np.all(np.isfinite(u_limit)):
+            raise ValueError("the untuned design fails to simulate on the evaluation batch; "
+                             "its peaks cannot set the limits")
+        unit = LossWeights(u_limit=u_limit, t_from=t_from).replace(
+            tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
+        (loss, _), (_, g_w) = batch_value_and_grad((self.init_params, unit), batch,
+                                                   self.options)
+        terms = {k: float(v) for k, v in terms_from_weight_gradient(unit, g_w).items()}
+        self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
+        return normalized_weights(terms, u_limit=u_limit, t_from=t_from,
+                                  limit_weight=limit_weight)
 
     # ------------------------------------------------------------ state
     def reset(self) -> None:
         """Back to the initial parameters, a fresh optimizer state and step 0."""
         self.params = self.init_params
         self.opt_state = self.optimizer.init(eqx.filter(self.params, eqx.is_inexact_array))
-        self.key = jax.random.PRNGKey(self.config.seed)
         self.step_count = 0
         self.n_skipped = 0
         self.history: list[dict] = []
+        self.best = (self.init_params, 0, np.inf)  # (params, step, loss) of the selection
 
     def fingerprint(self) -> str:
         """SHA-256 of the configuration: robot, maneuver, config, weights, start, optimizer."""
@@ -425,6 +515,7 @@ class Tuner:
             "config": self.config.as_dict(),
             "weights": self.weights.as_dict(),
             "init": _leaves_json(self.init_params),
+            "frozen": list(self.frozen),
             "optimizer": [str(opt_struct),
                           [list(np.shape(x)) for x in jax.tree.leaves(self.opt_state)]],
         }
@@ -436,33 +527,27 @@ class Tuner:
         return (self.params if params is None else params).to_controller(self.robot)
 
     # ------------------------------------------------------------ evaluation
-    def value_and_grad(self, params: TunableParams, batch: Batch):
+    def value_and_grad(self, params: TunableParams, batch: jf.Sample):
         """``(loss, terms, grad_params, aux)`` of the batch (one compiled gradient)."""
         (loss, aux), (g_params, g_weights) = batch_value_and_grad(
-            (params, self.weights), batch, self.robot, self.maneuver, self.options
+            (_freeze(params, self.frozen), self.weights), batch, self.options
         )
         terms = terms_from_weight_gradient(self.weights, g_weights)
         return loss, terms, g_params, aux
 
-    def nominal_batch(self) -> Batch:
-        """The batch on which :meth:`evaluate` scores parameters (fixed; sample 0 nominal)."""
-        key = jax.random.fold_in(jax.random.PRNGKey(self.config.seed), 2**31 - 1)
-        return sample_batch(key, self.robot, self.config.uncertainty, self.config.batch_size)
-
     def evaluate(self, params: TunableParams | None = None) -> dict:
-        """Loss and weighted terms of ``params`` on :meth:`nominal_batch` (floats)."""
+        """Loss and weighted terms of ``params`` on :meth:`evaluation_batch` (floats)."""
         params = self.params if params is None else params
-        loss, terms, _, aux = self.value_and_grad(params, self.nominal_batch())
+        loss, terms, _, aux = self.value_and_grad(params, self.evaluation_batch())
         out = {"loss": float(loss), **{k: float(v) for k, v in terms.items()}}
         out["peak_u"] = np.asarray(aux["peak_u"][0]).tolist()  # nominal sample
         out["n_failed"] = int(np.sum(np.asarray(aux["status"]) != 0))
         return out
 
     def loss_value(self, params: TunableParams | None = None) -> float:
-        """The loss of ``params`` on :meth:`nominal_batch`, forward simulations only."""
+        """The loss of ``params`` on :meth:`evaluation_batch`, forward simulations only."""
         params = self.params if params is None else params
-        loss, _ = batch_value((params, self.weights), self.nominal_batch(), self.robot,
-                              self.maneuver, self.options)
+        loss, _ = batch_value((params, self.weights), self.evaluation_batch(), self.options)
         return float(loss)
 
     # ------------------------------------------------------------ stepping
@@ -471,20 +556,35 @@ class Tuner:
 
         The row's losses and terms are those of the parameters before the update: the
         batch mean (``loss``, the terms) and the nominal sample's (``loss_nominal``);
-        ``t_switch`` is after the update.
+        ``feasible`` says whether their limit term is exactly 0; ``t_switch`` is after
+        the update. With a line-search optimizer the terms are not computed (NaN).
         """
         t0 = time.perf_counter()
-        self.key, sub = jax.random.split(self.key)
-        batch = sample_batch(sub, self.robot, self.config.uncertainty, self.config.batch_size)
-        loss, terms, grads, aux = self.value_and_grad(self.params, batch)
+        batch = self.batch(self.step_count)
+        before = self.params
+        if self.line_search:
+            params, opt_state, loss, grads = _line_search_step(
+                self.optimizer, self.params, self.opt_state, batch, self.weights, self.options,
+                self.frozen)
+            losses = None
+            terms = {k: np.nan for k in TERMS}
+            n_failed = 0
+            feasible = False
+        else:
+            loss, terms, grads, aux = self.value_and_grad(self.params, batch)
+            losses = np.asarray(aux["losses"])
+            n_failed = int(np.sum(np.asarray(aux["status"]) != 0))
+            feasible = float(terms["limit"]) == 0.0
         gnorm = float(np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in jax.tree.leaves(grads))))
         loss_f = float(loss)
-        n_failed = int(np.sum(np.asarray(aux["status"]) != 0))
         finite = np.isfinite(loss_f) and np.isfinite(gnorm)
         if finite:
-            self.params, self.opt_state = _apply_update(
-                self.optimizer, grads, self.opt_state, self.params
-            )
+            if self.line_search:
+                self.params, self.opt_state = params, opt_state
+            else:
+                self.params, self.opt_state = _apply_update(
+                    self.optimizer, grads, self.opt_state, self.params
+                )
         else:
             self.n_skipped += 1
             logger.warning(
@@ -493,22 +593,43 @@ class Tuner:
                 "loss" if not np.isfinite(loss_f) else "gradient", n_failed,
                 self.config.batch_size, self.n_skipped,
             )
+        self._select(before, loss_f, feasible and finite)
         self.step_count += 1
         row = {"step": self.step_count, "loss": loss_f,
-               "loss_nominal": float(np.asarray(aux["losses"])[0]),
-               **{k: float(v) for k, v in terms.items()},
+               "loss_nominal": loss_f if losses is None else float(losses[0]),
+               **{k: float(v) for k, v in terms.items()}, "feasible": int(feasible),
                "grad_norm": gnorm, "t_switch": float(self.params.t_switch()),
                "n_failed": n_failed, "skipped": int(not finite),
                "time_s": time.perf_counter() - t0}
         self.history.append(row)
         return row
 
+    def _select(self, params, loss: float, feasible: bool) -> None:
+        """Keep the selected iterate (module docstring) up to date."""
+        if not feasible:
+            return
+        deterministic = self.config.batch_size == 1
+        if not deterministic or loss < self.best[2]:
+            self.best = (params, self.step_count, loss)
+
+    def selected(self) -> tuple[TunableParams, int]:
+        """The selected iterate and its step (0 = the start; see the module docstring).
+
+        With a line-search optimizer, which reports no breakdown, it is the last one.
+        """
+        if self.line_search:
+            return self.params, self.step_count
+        return self.best[0], self.best[1]
+
     def save(self, directory) -> None:
         """Write a checkpoint of the current state into ``directory``."""
         save_checkpoint(
             directory, fingerprint=self.fingerprint(), step=self.step_count,
-            params=self.params, opt_state=self.opt_state, key=self.key,
-            n_skipped=self.n_skipped, history=self.history, config=self.config.as_dict(),
+            params=(self.params, self.best[0]), opt_state=self.opt_state,
+            key=np.asarray([self.best[1], self.config.seed], dtype=np.int64),
+            n_skipped=self.n_skipped,
+            history=self.history + [{"selected_loss": self.best[2]}],
+            config=self.config.as_dict(),
         )
 
     def restore(self, directory) -> None:
@@ -518,10 +639,15 @@ class Tuner:
             tuning.CheckpointError: none there, damaged, or another configuration's.
         """
         ck = load_checkpoint(directory, fingerprint=self.fingerprint(),
-                             params_template=self.init_params, opt_template=self.opt_state)
-        self.params, self.opt_state, self.key = ck["params"], ck["opt_state"], ck["key"]
+                             params_template=(self.init_params, self.init_params),
+                             opt_template=self.opt_state)
+        self.params, best = ck["params"]
+        self.opt_state = ck["opt_state"]
         self.step_count, self.n_skipped = ck["step"], ck["n_skipped"]
-        self.history = list(ck["history"])
+        history = list(ck["history"])
+        best_loss = float(history.pop()["selected_loss"])
+        self.best = (best, int(np.asarray(ck["key"])[0]), best_loss)
+        self.history = history
 
     def run(self, steps: int, *, checkpoint_dir=None, resume: bool = False,
             progress: bool = False, callback: Callable[[dict], None] | None = None
@@ -533,7 +659,7 @@ class Tuner:
             checkpoint_dir: where checkpoints go (every ``config.checkpoint_every`` steps
                 and at the end); ``None``: no checkpoints.
             resume: first load the checkpoint in ``checkpoint_dir``.
-            progress: show a tqdm bar with the loss.
+            progress: show a tqdm bar with the loss, the rate and the ETA.
             callback: called with each history row.
 
         Raises:
@@ -570,17 +696,20 @@ class Tuner:
                 bar.close()
         if checkpoint_dir is not None:
             self.save(checkpoint_dir)
-        return TuneResult(params=self.params, controller=self.controller(),
+        params, selected_step = self.selected()
+        return TuneResult(params=params, controller=self.controller(params),
                           history=list(self.history), n_skipped=self.n_skipped,
-                          step=self.step_count)
+                          step=self.step_count, selected_step=selected_step,
+                          final_params=self.params)
 
 
 def tune(robot: jf.Robot, maneuver: jf.Maneuver, steps: int, config: TuneConfig = TuneConfig(),
          **kwargs) -> TuneResult:
     """Tune and return the result: ``Tuner(robot, maneuver, config, **kwargs).run(steps)``.
 
-    ``kwargs`` go to :class:`Tuner` (``weights``, ``optimizer``, ``init``) and to
-    :meth:`Tuner.run` (``checkpoint_dir``, ``resume``, ``progress``, ``callback``).
+    ``kwargs`` go to :class:`Tuner` (``weights``, ``optimizer``, ``init``, ``t_from``,
+    ``limit_weight``) and to :meth:`Tuner.run` (``checkpoint_dir``, ``resume``,
+    ``progress``, ``callback``).
     """
     run_keys = ("checkpoint_dir", "resume", "progress", "callback")
     run_kwargs = {k: kwargs.pop(k) for k in run_keys if k in kwargs}

@@ -1,0 +1,183 @@
+"""Held-out evaluation: designs compared on Monte Carlo maneuvers the tuner never saw.
+
+A tuned design is only worth its loss on the batches it was tuned on if it also does
+better on new maneuvers. :func:`holdout` draws ``n`` samples from the same
+perturbation model and keys as :func:`jaxflex.monte_carlo` (sample ``i`` of seed
+``seed``), with a seed the tuner did not use, and simulates every design on the SAME
+samples. Per sample it records the loss (the tuner's objective), the status, the
+settling time, the peak tip deflection and the peak inputs; per design the median and
+the 95th percentile of each.
+
+Each chunk of samples is one compiled program (the LQR gains one sample at a time
+with ``jax.lax.map``, then the vmapped simulations, as in the tuner's batches); every
+design and every chunk reuses it, since the gains and samples are traced arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflex as jf
+
+from ._loss import LossWeights, SimOptions, simulate_with_loss
+from ._params import TunableParams
+
+#: Save points of the held-out simulations over the horizon: 5 ms apart over 20 s,
+#: for the settling time and the peak inputs (the stabilizer's kick peaks a few ms after
+#: the switch, so a peak on this grid can sit below the true one by a few percent; both
+#: designs are measured on the same grid).
+HOLDOUT_N_SAVE = 4001
+
+#: Statistics reported per quantity.
+PERCENTILES = (50, 95)
+
+
+def draw_samples(robot: jf.Robot, maneuver: jf.Maneuver, indices, *, seed: int,
+                 scatter: jf.Scatter | None = None) -> jf.Sample:
+    """The Monte Carlo samples of ``indices`` (those of ``jaxflex.monte_carlo`` with the
+    same seed and scatter), stacked along a leading axis."""
+    scatter = jf.Scatter() if scatter is None else scatter
+
+    def one(index):
+        return scatter.sample(jax.random.fold_in(jax.random.key(seed), index), robot, maneuver)
+
+    return jax.vmap(one)(jnp.asarray(indices))
+
+
+@eqx.filter_jit
+def _chunk(params: TunableParams, weights: LossWeights, samples: jf.Sample,
+           options: SimOptions):
+    def gains(sample):
+        return params.to_controller(sample.robot).prepare(sample.robot, sample.maneuver)
+
+    def one(sample, prepared):
+        controller = jf.Prepared(params.to_controller(sample.robot), prepared)
+        traj, loss, _ = simulate_with_loss(controller, sample.robot, sample.maneuver, weights,
+                                           options)
+        metrics = jf.trajectory_metrics(sample.robot, sample.maneuver, traj)
+        return {"loss": loss, "status": traj.status,
+                "settling_time": metrics.settling_time,
+                "peak_tip": jnp.max(metrics.peak_tip_deflection),
+                "peak_u": metrics.peak_input}
+
+    return jax.vmap(one)(samples, jax.lax.map(gains, samples))
+
+
+@dataclasses.dataclass(frozen=True)
+class HoldoutResult:
+    """Per-sample results of :func:`holdout` for each design, and their statistics.
+
+    Attributes:
+        per_sample: ``{design: {quantity: (n,) or (n, m) array}}`` with ``loss``,
+            ``status``, ``settling_time`` (s, ``inf`` if never settled),
+            ``peak_tip`` (m, largest over the links) and ``peak_u`` (N, N m, per input).
+        summary: JSON-ready ``{design: {quantity: {"p50", "p95", ...}}}`` plus the
+            sample count, seed and failures.
+    """
+
+    per_sample: dict
+    summary: dict
+
+
+def _stat(values: np.ndarray) -> dict:
+    out = {}
+    for q in PERCENTILES:
+        v = float(np.percentile(values, q, axis=0)) if values.ndim == 1 else [
+            float(x) for x in np.percentile(values, q, axis=0)]
+        out[f"p{q}"] = v
+    return out
+
+
+def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: LossWeights,
+            options: SimOptions, *, n: int = 256, seed: int = 1,
+            scatter: jf.Scatter | None = None, chunk: int = 32,
+            progress: bool = True) -> HoldoutResult:
+    """Simulate every design on the same ``n`` held-out samples and compare them.
+
+    Args:
+        robot, maneuver: the nominal problem.
+        designs: ``{name: TunableParams}``, e.g. ``{"untuned": ..., "tuned": ...}``.
+        weights: the objective the loss column reports (the tuner's).
+        options: how each simulation runs; its ``n_save`` is replaced by
+            :data:`HOLDOUT_N_SAVE` (a fine grid for the settling times and peaks).
+        n: number of held-out samples.
+        seed: their Monte Carlo seed (use one the tuner did not draw from).
+        scatter: the perturbation model (default ``jaxflex.Scatter()``).
+        chunk: samples per compiled batch.
+        progress: show a tqdm bar (samples/s and ETA).
+
+    Returns:
+        A :class:`HoldoutResult`. Statistics are over the samples whose simulation
+        succeeded under EVERY design (so each design is judged on the same maneuvers);
+        the failures are listed with their reasons.
+
+    Raises:
+        ValueError: ``n`` or ``chunk`` < 1, a bad seed, an empty ``designs``, or designs
+            of different stabilizers' shapes.
+    """
+    for name, value in (("n", n), ("chunk", chunk)):
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} = {value!r}; expected an integer >= 1")
+    if not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed = {seed!r}; expected an integer in [0, 2**32)")
+    if not designs:
+        raise ValueError("designs is empty; expected {name: TunableParams}")
+    for name, params in designs.items():
+        if not isinstance(params, TunableParams):
+            raise ValueError(f"designs[{name!r}] = {params!r}; expected tuning.TunableParams")
+        params.check(robot)
+    weights.check(robot)
+    options = dataclasses.replace(options, n_save=HOLDOUT_N_SAVE)
+    size = min(int(chunk), int(n))
+    n_chunks = -(-int(n) // size)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n * len(designs), desc="held-out maneuvers", unit="maneuver",
+                   dynamic_ncols=True)
+    per_sample = {}
+    try:
+        for name, params in designs.items():
+            parts = []
+            for c in range(n_chunks):
+                # The last chunk repeats its last index up to the chunk size (one
+                # compiled shape); the repeats are dropped.
+                idx = np.minimum(np.arange(c * size, (c + 1) * size), n - 1)
+                samples = draw_samples(robot, maneuver, idx, seed=seed, scatter=scatter)
+                out = jax.tree.map(np.asarray, _chunk(params, weights, samples, options))
+                keep = min(size, n - c * size)
+                parts.append(jax.tree.map(lambda x, k=keep: x[:k], out))
+                if bar is not None:
+                    bar.update(keep)
+            per_sample[name] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    finally:
+        if bar is not None:
+            bar.close()
+    return HoldoutResult(per_sample=per_sample,
+                         summary=summarize_holdout(per_sample, n=n, seed=seed))
+
+
+def summarize_holdout(per_sample: dict, *, n: int, seed: int) -> dict:
+    """Median and 95th percentile of each quantity per design, over the samples that
+    every design simulated successfully; the failures with their reasons."""
+    ok = np.ones(n, dtype=bool)
+    failures = {}
+    for name, rows in per_sample.items():
+        status = rows["status"]
+        bad = status != jf.Status.OK
+        ok &= ~bad
+        failures[name] = [{"index": int(i), "reason": jf.status_message(int(status[i]))}
+                          for i in np.flatnonzero(bad)]
+    summary = {"n": int(n), "seed": int(seed), "n_compared": int(ok.sum()),
+               "failures": failures, "designs": {}}
+    for name, rows in per_sample.items():
+        summary["designs"][name] = {
+            k: _stat(np.asarray(v)[ok]) for k, v in rows.items() if k != "status"
+        } if ok.any() else {}
+    return summary
