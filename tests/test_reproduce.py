@@ -1,7 +1,8 @@
 """Tests of ``jaxflex reproduce``: files, summary content, the experiment controller, CLI.
 
 One short reproduction (``T_FINAL`` = 8 s, 161 save points) runs once for the module:
-one closed-loop compile serves all five experiments.
+one closed-loop compile serves all five experiments (and the re-runs of two of them
+that are compared with the independent SciPy baseline, 3 s past the switch).
 """
 
 from __future__ import annotations
@@ -13,6 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import (
+    SCIPY_OUTPUT_ATOL,
+    SCIPY_TIP_ATOL,
+    TRACK_TOL,
+    assert_matches_baseline,
+    baseline_run,
+)
 
 import jaxflex as jf
 from jaxflex import _cli
@@ -23,11 +31,11 @@ from jaxflex._reproduce import (
     _PaperExperiments,
     _settle_time,
     reproduce,
+    run_experiments,
 )
 
 T_FINAL = 8.0
 N_SAVE = 161
-TRACK_TOL = 1e-6  # exact tracking, m / rad
 
 EXPERIMENT_KEYS = {
     "title", "status", "status_code", "max_abs_error_before_switch",
@@ -45,6 +53,29 @@ def reproduction(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduction")
     summary = reproduce(out, t_final=T_FINAL, n_save=N_SAVE, progress=False)
     return out, summary
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    """The SciPy baseline's runs of two experiments at the reproduction's save times."""
+    ts = np.linspace(0.0, T_FINAL, N_SAVE)
+    return {name: baseline_run(name, ts) for name in ("none", "composite")}
+
+
+@pytest.mark.parametrize("name", ["none", "composite"])
+def test_experiment_trajectories_match_the_scipy_baseline(reproduction, baseline, name):
+    """The experiment's whole trajectory (run again: the reproduction's compiled program)
+    against the independent SciPy baseline: tips, outputs, inputs at every save time."""
+    trajs, _ = run_experiments(jf.Robot.paper(), jf.Maneuver.paper(), t_final=T_FINAL,
+                               n_save=N_SAVE, experiments=(name,), progress=False)
+    traj = jax.tree.map(np.asarray, trajs[name])
+    assert_matches_baseline(traj, name, T_FINAL)
+    # The summary reports this trajectory.
+    entry = reproduction[1]["experiments"][name]
+    np.testing.assert_allclose(list(entry["peak_tip_deflection_m"].values()),
+                               np.abs(traj.tip_deflection).max(0), rtol=1e-12)
+    np.testing.assert_allclose(list(entry["max_abs_error_after_switch"].values()),
+                               np.abs(traj.y - traj.y_ref)[traj.ts > 5.0].max(0), rtol=1e-12)
 
 
 def test_files_written(reproduction):
@@ -80,15 +111,16 @@ def test_summary_json_matches_return_value_and_has_the_keys(reproduction):
     assert loaded["n_save"] == N_SAVE
 
 
-def test_summary_values_are_the_papers_findings(reproduction):
+def test_summary_values_are_the_papers_findings(reproduction, baseline):
     _, s = reproduction
     e = s["experiments"]
-    # Inverse control: exact tracking, persistent vibration (SciPy baseline: peak tip
-    # deflections 0.0357 m and 0.0079 m).
+    # Inverse control: exact tracking, persistent vibration; its peak tip deflections
+    # are the SciPy baseline's over the same save times (0.0357 m and 0.0079 m).
     for name in ("none", "composite", "decoupled", "velocity"):
         assert max(e[name]["max_abs_error_before_switch"].values()) < TRACK_TOL, name
     np.testing.assert_allclose(list(e["none"]["peak_tip_deflection_m"].values()),
-                               [0.0357, 0.0079], rtol=0.02)
+                               np.abs(baseline["none"]["tip"]).max(0), rtol=0,
+                               atol=SCIPY_TIP_ATOL)
     assert max(e["none"]["max_abs_error_after_switch"].values()) < TRACK_TOL
     assert e["none"]["tip_settle_time_s"] is None  # never below 1 mm
     assert e["none"]["peak_tip_deflection_after_switch_m"]["link1"] > 5e-3
@@ -97,11 +129,13 @@ def test_summary_values_are_the_papers_findings(reproduction):
     for name in ("decoupled", "velocity"):
         assert max(e[name]["max_abs_error_after_switch"].values()) < TRACK_TOL, name
         assert e[name]["peak_abs_input"]["u1"] > 0.0
-    # Composite switched: a small tracking error after the switch (SciPy baseline:
-    # ~0.022, on th_1 in rad), vibration damped below 1 mm soon after the switch.
+    # Composite switched: a small tracking error after the switch (0.022 rad on th_1),
+    # the SciPy baseline's at every output; vibration below 1 mm soon after the switch.
     err = e["composite"]["max_abs_error_after_switch"]
     assert 1e-4 < max(err.values()) < 0.05
-    np.testing.assert_allclose(err["th_1"], 0.022, rtol=0.05)
+    ref = baseline["composite"]
+    np.testing.assert_allclose(list(err.values()), np.abs(ref["err"][ref["ts"] > 5.0]).max(0),
+                               rtol=0, atol=SCIPY_OUTPUT_ATOL)
     assert e["composite"]["tip_settle_time_s"] is not None
     assert 5.0 <= e["composite"]["tip_settle_time_s"] < 7.0
     # Composite alone: far from the reference while the inverse controller would track.
