@@ -1,17 +1,22 @@
-"""Checkpoints of a tuning run: ``checkpoint.npz`` (arrays) + ``checkpoint.json`` (the rest).
+"""Checkpoints of a tuning run: one file, ``checkpoint.npz``, written atomically.
 
 A checkpoint holds everything the next step depends on, bit for bit: the parameters,
 the optimizer state, the RNG key, the step count, the number of skipped updates and
 the history so far, plus the fingerprint of the configuration that produced it.
-Arrays are stored in NPZ (float64 exactly); the history goes to JSON, whose floats
-round-trip exactly in Python. Both files are written to temporary names and moved
-into place, so an interrupted write never leaves a half checkpoint behind.
+Arrays are stored in NPZ (float64 exactly); the rest (step, history, configuration,
+tree structures) is JSON, whose floats round-trip exactly in Python, stored inside the
+same NPZ as the byte array ``meta``. The file is written under a temporary name,
+flushed to disk, and moved into place with ONE ``os.replace``: a reader sees either
+the previous checkpoint or the new one, whole, never the arrays of one step beside the
+step count and history of another. The JSON also records the names, shapes and dtypes
+of the arrays, and loading refuses a file whose arrays do not match it.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import jax
@@ -20,8 +25,11 @@ import numpy as np
 __all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint", "checkpoint_exists"]
 
 NPZ_NAME = "checkpoint.npz"
+#: The metadata file of format 1 (two files, renamed one after the other); it is no
+#: longer written, and a save removes a leftover one.
 JSON_NAME = "checkpoint.json"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+_META = "meta"  # the NPZ entry holding the JSON metadata (uint8 bytes)
 
 
 class CheckpointError(ValueError):
@@ -35,8 +43,12 @@ def _flatten(tree, prefix):
 
 
 def checkpoint_exists(directory) -> bool:
-    d = Path(directory)
-    return (d / NPZ_NAME).is_file() and (d / JSON_NAME).is_file()
+    """Whether ``directory`` holds a checkpoint file (its contents are checked on load)."""
+    return (Path(directory) / NPZ_NAME).is_file()
+
+
+def _manifest(arrays: dict) -> dict:
+    return {k: [list(v.shape), v.dtype.str] for k, v in sorted(arrays.items())}
 
 
 def save_checkpoint(directory, *, fingerprint: str, step: int, params, opt_state, key,
@@ -59,15 +71,31 @@ def save_checkpoint(directory, *, fingerprint: str, step: int, params, opt_state
         "config": config,
         "history": history,
     }
-    tmp_npz = d / (NPZ_NAME + ".tmp.npz")
-    tmp_json = d / (JSON_NAME + ".tmp")
-    with open(tmp_npz, "wb") as f:
-        np.savez(f, **arrays)
-    with open(tmp_json, "w") as f:
-        json.dump(meta, f, indent=1)
-    os.replace(tmp_npz, d / NPZ_NAME)
-    os.replace(tmp_json, d / JSON_NAME)
+    meta["arrays"] = _manifest(arrays)
+    blob = np.frombuffer(json.dumps(meta, indent=1).encode(), dtype=np.uint8)
+    tmp = d / (NPZ_NAME + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays, **{_META: blob})
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, d / NPZ_NAME)  # the one step that publishes the new checkpoint
+    _fsync_directory(d)
+    (d / JSON_NAME).unlink(missing_ok=True)  # format 1's metadata, if left over
     return d
+
+
+def _fsync_directory(d: Path) -> None:
+    """Make the rename itself durable (POSIX); a no-op where directories cannot be opened."""
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _restore(template, arrays, prefix, n, what):
@@ -99,19 +127,32 @@ def load_checkpoint(directory, *, fingerprint: str, params_template, opt_templat
     d = Path(directory)
     if not checkpoint_exists(d):
         raise CheckpointError(
-            f"no checkpoint in {str(d)!r} (expected {NPZ_NAME} and {JSON_NAME}); run without "
-            "--resume first"
+            f"no checkpoint in {str(d)!r} (expected {NPZ_NAME}); run without --resume first"
         )
     try:
-        with open(d / JSON_NAME) as f:
-            meta = json.load(f)
-        with np.load(d / NPZ_NAME) as z:
+        with np.load(d / NPZ_NAME, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(f"damaged checkpoint in {str(d)!r}: {err}") from None
-    if meta.get("format") != FORMAT_VERSION:
+    if _META not in arrays:
         raise CheckpointError(
-            f"checkpoint format {meta.get('format')!r}; this version reads {FORMAT_VERSION}"
+            f"checkpoint in {str(d)!r} has no metadata: it is format 1 (two files, "
+            f"{NPZ_NAME} and {JSON_NAME}, which an interrupted save can leave from two "
+            f"different steps); this version reads format {FORMAT_VERSION}: start afresh"
+        )
+    try:
+        meta = json.loads(arrays.pop(_META).tobytes().decode())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise CheckpointError(f"damaged checkpoint metadata in {str(d)!r}: {err}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_VERSION:
+        found = meta.get("format") if isinstance(meta, dict) else meta
+        raise CheckpointError(
+            f"checkpoint format {found!r}; this version reads {FORMAT_VERSION}"
+        )
+    if meta.get("arrays") != _manifest(arrays):
+        raise CheckpointError(
+            f"damaged checkpoint in {str(d)!r}: its arrays do not match its metadata "
+            f"(written by step {meta.get('step')!r})"
         )
     if meta["fingerprint"] != fingerprint:
         raise CheckpointError(
