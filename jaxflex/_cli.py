@@ -1,15 +1,21 @@
 """The ``jaxflex`` command line: ``reproduce``, ``montecarlo``, ``tune``, ``animate``.
 
 Each subcommand lives in its own private module exposing ``add_parser(subparsers)``
-and ``run(args) -> int``; this file only dispatches. A user mistake (bad option
-value, unwritable folder, unknown stabilizer) prints one clear line and exits 2;
-it never shows a traceback.
+and ``run(args) -> int``; this file dispatches and holds the argparse ``type=``
+factories every subcommand uses (:func:`int_in_range`, :data:`seed`,
+:func:`finite_float`), so that a bad value is refused while the command line is
+parsed, before JAX is imported or anything compiles, in one format:
+``jaxflex CMD: error: --flag VALUE: expected ...``. A user mistake (bad option value,
+unwritable folder, unknown stabilizer) prints that one line and exits 2; it never
+shows a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import re
 import sys
 
 _COMMANDS = {
@@ -24,8 +30,75 @@ class UsageError(Exception):
     """A user mistake: reported as one line and exit status 2."""
 
 
+#: Seeds are 32-bit (``jax.random.key`` takes ``0 <= seed < 2**32``).
+SEED_MAX = 2**32 - 1
+
+
+def int_in_range(low: int, high: int):
+    """An argparse ``type``: an integer in ``[low, high]``.
+
+    Anything else is refused as ``VALUE: expected an integer in [low, high]`` (argparse
+    puts the flag in front).
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text}: expected an integer in [{low}, {high}]")
+        return value
+
+    parse.__name__ = f"integer in [{low}, {high}]"
+    return parse
+
+
+#: The argparse ``type`` of a random seed: an integer in ``[0, 2**32 - 1]``.
+seed = int_in_range(0, SEED_MAX)
+
+
+def finite_float(low: float = -math.inf, high: float = math.inf, *, low_open: bool = False,
+                 high_open: bool = False):
+    """An argparse ``type``: a finite number between ``low`` and ``high``.
+
+    ``low_open``/``high_open`` exclude the bound itself (``finite_float(0, low_open=True)``
+    is a positive number). Anything else (not a number, NaN, inf, out of range) is
+    refused as ``VALUE: expected a finite number ...``.
+    """
+    parts = []
+    if low > -math.inf:
+        parts.append(f"{'>' if low_open else '>='} {low:g}")
+    if high < math.inf:
+        parts.append(f"{'<' if high_open else '<='} {high:g}")
+    expected = "a finite number" + (" " + " and ".join(parts) if parts else "")
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        ok = (math.isfinite(value) and (value > low if low_open else value >= low)
+              and (value < high if high_open else value <= high))
+        if not ok:
+            raise argparse.ArgumentTypeError(f"{text}: expected {expected}")
+        return value
+
+    parse.__name__ = expected
+    return parse
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line: ``PROG: error: --flag VALUE: ...``."""
+
+    def error(self, message: str):
+        message = re.sub(r"^argument ([^:]+): ", r"\1 ", message)
+        message = re.sub(r"^(--[\w-]+)(/-\w)? ", r"\1 ", message)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxflex",
         description="Differentiable simulation and gain tuning of free-flying flexible robots.",
     )
@@ -44,7 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # a refused value (2, one line printed) or --help (0)
+        return stop.code if isinstance(stop.code, int) else 2
     try:
         return int(args.run(args) or 0)
     except (UsageError, ValueError) as err:

@@ -7,8 +7,19 @@ import math
 import sys
 import time
 
+from ._cli import finite_float, int_in_range
+
 _STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
 _VIEWS = ("both", "maneuver", "robot")
+
+# Bounds of the options, checked while parsing, before anything is simulated.
+MAX_T = 1e6  # s, simulated horizon
+MAX_FRAMES = 10_000
+MIN_DPI, MAX_DPI = 10.0, 1200.0
+#: Pixels of one frame (width x height); the writer holds frames of this size.
+MAX_FRAME_PIXELS = 40_000_000
+#: The figure sizes of jaxflex.animate, inches (the default figsize of each view).
+_FIGSIZE = {"both": (10.4, 5.4), "single": (6.0, 6.0)}
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -31,12 +42,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "(flexible-mode LQR from --t-switch on), 'velocity' (velocity feedback from "
         "--t-switch on) (default: composite)",
     )
-    parser.add_argument("--t-switch", type=float, default=5.0, metavar="S",
+    parser.add_argument("--t-switch", type=finite_float(0, MAX_T), default=5.0, metavar="S",
                         help="switching time of the stabilizer, s (default: 5)")
-    parser.add_argument("--t-final", type=float, default=20.0, metavar="S",
+    parser.add_argument("--t-final", type=finite_float(0, MAX_T, low_open=True), default=20.0,
+                        metavar="S",
                         help="simulated horizon, s (default: 20)")
     parser.add_argument(
-        "--magnification", type=float, default=None, metavar="K",
+        "--magnification", type=finite_float(0, 1e6), default=None, metavar="K",
         help="deflection magnification k >= 0 (dimensionless; 1 = true scale) "
         "(default: a round number that draws the largest deflection at about a quarter "
         "of a link length)",
@@ -47,15 +59,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--printed-stiffness", action="store_true",
                         help="use the paper's printed link stiffness EI = 120 N m^2 instead "
                         "of the calibrated EI = 60 N m^2 (default: calibrated)")
-    parser.add_argument("--fps", type=float, default=20.0,
+    parser.add_argument("--fps", type=finite_float(0, 1000, low_open=True), default=20.0,
                         help="frames per second of the animation (default: 20)")
-    parser.add_argument("--max-frames", type=int, default=200, metavar="N",
+    parser.add_argument("--max-frames", type=int_in_range(1, MAX_FRAMES), default=200, metavar="N",
                         help="at most N frames, thinned evenly from the 201 times saved over "
                         "--t-final (default: 200)")
     parser.add_argument("--view", default="both", choices=_VIEWS,
                         help="'maneuver' (inertial frame), 'robot' (close-up moving with the "
                         "platform) or 'both' side by side (default: both)")
-    parser.add_argument("--dpi", type=float, default=80.0,
+    parser.add_argument("--dpi", type=finite_float(MIN_DPI, MAX_DPI), default=80.0,
                         help="resolution, dots per inch (default: 80)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress output (default: progress on stderr)")
@@ -66,23 +78,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _check(args) -> None:
     from ._cli import UsageError
 
-    if not (math.isfinite(args.t_final) and args.t_final > 0):
-        raise UsageError(f"--t-final = {args.t_final}; expected a positive time in s")
+    # Every value is range-checked by its argparse type (jaxflex._cli); what is left
+    # here relates options to each other or to the machine.
     if args.stabilizer not in ("none", "composite_only") and not (
         math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
     ):
         raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
                          f"--t-final = {args.t_final} s")
-    if args.magnification is not None and not (
-        math.isfinite(args.magnification) and args.magnification >= 0
-    ):
-        raise UsageError(f"--magnification = {args.magnification}; expected a number >= 0")
-    if not (math.isfinite(args.fps) and args.fps > 0):
-        raise UsageError(f"--fps = {args.fps}; expected a positive number of frames per second")
-    if args.max_frames < 1:
-        raise UsageError(f"--max-frames = {args.max_frames}; expected an integer >= 1")
-    if not (math.isfinite(args.dpi) and args.dpi > 0):
-        raise UsageError(f"--dpi = {args.dpi}; expected a positive number")
+    width, height = _FIGSIZE["both" if args.view == "both" else "single"]
+    pixels = round(width * args.dpi) * round(height * args.dpi)
+    if pixels > MAX_FRAME_PIXELS:
+        raise UsageError(
+            f"--dpi {args.dpi:g}: a frame of {round(width * args.dpi)} x "
+            f"{round(height * args.dpi)} pixels; expected at most "
+            f"{MAX_FRAME_PIXELS / 1e6:g} megapixels per frame"
+        )
     from ._animate import _check_path
 
     try:

@@ -13,7 +13,17 @@ import math
 import sys
 from pathlib import Path
 
+from ._cli import finite_float, int_in_range, seed
+
 _STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
+
+# Bounds of the options (jaxflex.monte_carlo checks n and n_save against the same
+# limits, and n * n_save against the memory available, before compiling).
+MAX_N = 100_000_000  # jaxflex._montecarlo.MAX_N
+MAX_N_SAVE = 1_000_000  # jaxflex._montecarlo.MAX_N_SAVE
+MAX_CHUNK = 65_536  # samples per compiled batch
+MAX_T = 1e6  # s, simulated time
+MAX_STEPS = 100_000_000  # solver steps per phase
 
 
 def add_parser(subparsers):
@@ -28,32 +38,33 @@ def add_parser(subparsers):
             "reported, never fatal."
         ),
     )
-    parser.add_argument("--n", type=int, required=True, help="number of samples (required)")
+    parser.add_argument("--n", type=int_in_range(1, MAX_N), required=True,
+                        help="number of samples (required)")
     parser.add_argument("--stabilizer", default="composite", choices=_STABILIZERS,
                         help="stabilizer switched in after the inverse controller "
                              "(default: composite)")
-    parser.add_argument("--t-switch", type=float, default=5.0,
+    parser.add_argument("--t-switch", type=finite_float(0, MAX_T), default=5.0,
                         help="switching time, s (default: 5)")
     parser.add_argument("--gains", metavar="FILE", default=None,
                         help="a gains file (tuned.json of jaxflex tune, or the explorer's "
                              "export): run that design; its stabilizer and t_s replace "
                              "--stabilizer and --t-switch")
-    parser.add_argument("--seed", type=int, default=0,
+    parser.add_argument("--seed", type=seed, default=0,
                         help="random seed; sample i uses fold_in(key(seed), i) (default: 0)")
-    parser.add_argument("--chunk", type=int, default=256,
+    parser.add_argument("--chunk", type=int_in_range(1, MAX_CHUNK), default=256,
                         help="samples per compiled batch, rounded up to a multiple of the "
                              "device count (default: 256)")
-    parser.add_argument("--t-final", type=float, default=20.0,
+    parser.add_argument("--t-final", type=finite_float(0, MAX_T, low_open=True), default=20.0,
                         help="simulated time per sample, s (default: 20)")
-    parser.add_argument("--n-save", type=int, default=201,
+    parser.add_argument("--n-save", type=int_in_range(2, MAX_N_SAVE), default=201,
                         help="save points per sample, metrics use them (default: 201)")
-    parser.add_argument("--rtol", type=float, default=1e-7,
+    parser.add_argument("--rtol", type=finite_float(0, 1, low_open=True), default=1e-7,
                         help="relative tolerance of the adaptive solver (default: 1e-7)")
-    parser.add_argument("--atol", type=float, default=1e-9,
+    parser.add_argument("--atol", type=finite_float(0, 1, low_open=True), default=1e-9,
                         help="absolute tolerance of the adaptive solver (default: 1e-9)")
-    parser.add_argument("--max-steps", type=int, default=100_000,
+    parser.add_argument("--max-steps", type=int_in_range(1, MAX_STEPS), default=100_000,
                         help="solver step limit per phase of a sample (default: 100000)")
-    parser.add_argument("--batch-max-steps", type=int, default=None,
+    parser.add_argument("--batch-max-steps", type=int_in_range(1, MAX_STEPS), default=None,
                         help="step budget per phase of a sample inside a batch; a sample "
                              "that exhausts it is finished alone afterwards with "
                              "--max-steps, so one slow sample does not hold its batch "
@@ -69,29 +80,13 @@ def add_parser(subparsers):
 def _check(args):
     from ._cli import UsageError
 
-    if args.n < 1:
-        raise UsageError(f"--n = {args.n}; expected an integer >= 1")
-    if args.chunk < 1:
-        raise UsageError(f"--chunk = {args.chunk}; expected an integer >= 1")
-    if args.seed < 0:
-        raise UsageError(f"--seed = {args.seed}; expected an integer >= 0")
-    if not (math.isfinite(args.t_final) and args.t_final > 0):
-        raise UsageError(f"--t-final = {args.t_final}; expected a positive time in s")
+    # Every value is range-checked by its argparse type (jaxflex._cli); what is left
+    # here relates options to each other or to the machine.
     if args.stabilizer not in ("none", "composite_only") and not (
         math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
     ):
         raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
                          f"--t-final = {args.t_final} s")
-    if args.n_save < 2:
-        raise UsageError(f"--n-save = {args.n_save}; expected an integer >= 2")
-    for name in ("max_steps", "batch_max_steps"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            raise UsageError(f"--{name.replace('_', '-')} = {value}; expected an integer >= 1")
-    for name in ("rtol", "atol"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value > 0):
-            raise UsageError(f"--{name} = {value}; expected a positive tolerance")
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ._cli import finite_float, int_in_range
+
+MAX_T = 1e6  # s, simulated horizon
+#: Save points per experiment: five experiments of this many states are kept and plotted.
+MAX_N_SAVE = 100_000
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``reproduce`` on the ``jaxflex`` command's subparsers."""
@@ -29,11 +35,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "calibrated EI = 60 N m^2",
     )
     parser.add_argument(
-        "--t-final", type=float, default=20.0, metavar="S",
+        "--t-final", type=finite_float(0, MAX_T, low_open=True), default=20.0, metavar="S",
         help="simulated horizon, s (must exceed the 5 s switching time)",
     )
     parser.add_argument(
-        "--n-save", type=int, default=401, metavar="N",
+        "--n-save", type=int_in_range(2, MAX_N_SAVE), default=401, metavar="N",
         help="number of equally spaced save points over [0, t_final]",
     )
     parser.add_argument(

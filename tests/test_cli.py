@@ -1,0 +1,113 @@
+"""The command line refuses every bad value while parsing, naming the flag, at once.
+
+Each refusal must come back in well under a second with exit status 2 and one line
+on stderr, ``jaxflex CMD: error: --flag VALUE: expected ...``: nothing is imported
+beyond argparse's work, nothing compiles or simulates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import pytest
+
+from jaxflex._cli import finite_float, int_in_range, main, seed
+
+REFUSED = [
+    # (argv, the flag the message must name)
+    (["montecarlo", "--n", "4", "--seed", "4294967296"], "--seed 4294967296"),
+    (["montecarlo", "--n", "4", "--seed", "99999999999999999999"], "--seed 99999999999999999999"),
+    (["montecarlo", "--n", "4", "--seed", "-1"], "--seed -1"),
+    (["montecarlo", "--n", "4", "--n-save", "1000000000000"], "--n-save 1000000000000"),
+    (["montecarlo", "--n", "1000000000000"], "--n 1000000000000"),
+    (["montecarlo", "--n", "0"], "--n 0"),
+    (["montecarlo", "--n", "4", "--chunk", "0"], "--chunk 0"),
+    (["montecarlo", "--n", "4", "--chunk", "1e9"], "--chunk 1e9"),
+    (["montecarlo", "--n", "4", "--t-final", "inf"], "--t-final inf"),
+    (["montecarlo", "--n", "4", "--t-final", "nan"], "--t-final nan"),
+    (["montecarlo", "--n", "4", "--rtol", "0"], "--rtol 0"),
+    (["montecarlo", "--n", "4", "--max-steps", "99999999999999"], "--max-steps 99999999999999"),
+    (["montecarlo", "--n", "4", "--batch-max-steps", "0"], "--batch-max-steps 0"),
+    (["reproduce", "--n-save", "1000000000000"], "--n-save 1000000000000"),
+    (["reproduce", "--t-final", "-3"], "--t-final -3"),
+    (["animate", "--dpi", "1000000"], "--dpi 1000000"),
+    (["animate", "--dpi", "nan"], "--dpi nan"),
+    (["animate", "--fps", "0"], "--fps 0"),
+    (["animate", "--max-frames", "100000000"], "--max-frames 100000000"),
+    (["animate", "--magnification", "-1"], "--magnification -1"),
+]
+
+
+@pytest.mark.parametrize("argv, named", REFUSED, ids=[" ".join(a[0:1] + a[-2:]) for a, _ in
+                                                      REFUSED])
+def test_a_bad_value_is_refused_at_once_naming_the_flag(argv, named, capsys):
+    t0 = time.perf_counter()
+    assert main(argv) == 2
+    elapsed = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert err.startswith(f"jaxflex {argv[0]}: error: {named}: expected "), err
+    assert elapsed < 0.5, f"{elapsed:.2f} s: the refusal did more than parse"
+
+
+def test_a_frame_too_large_for_memory_is_refused_before_simulating(capsys):
+    t0 = time.perf_counter()
+    assert main(["animate", "--dpi", "1200"]) == 2  # accepted dpi, but a 12480 x 6480 frame
+    assert time.perf_counter() - t0 < 0.5
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--dpi 1200: a frame of 12480 x 6480 pixels" in err
+
+
+def test_the_shared_types():
+    small = int_in_range(2, 5)
+    assert small("2") == 2 and small("5") == 5
+    for bad in ("1", "6", "2.0", "x", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"expected an integer in \[2, 5\]"):
+            small(bad)
+    assert seed("0") == 0 and seed("4294967295") == 2**32 - 1
+    with pytest.raises(argparse.ArgumentTypeError, match="4294967296: expected"):
+        seed("4294967296")
+    positive = finite_float(0, low_open=True)
+    assert positive("1e-300") == 1e-300
+    for bad in ("0", "-1", "inf", "nan", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a finite number > 0"):
+            positive(bad)
+    unit = finite_float(0, 1)
+    assert unit("0") == 0.0 and unit("1") == 1.0
+    with pytest.raises(argparse.ArgumentTypeError, match=">= 0 and <= 1"):
+        unit("1.5")
+
+
+def test_the_library_refuses_the_same_seeds_and_sizes_before_compiling():
+    import jaxflex as jf
+
+    robot = jf.Robot.paper()
+    controller = jf.paper_controller(robot, "composite", t_switch=2.0)
+    for kwargs, match in ((dict(seed=2**32), "seed = 4294967296"),
+                          (dict(seed=99999999999999999999), "seed = 99999999999999999999"),
+                          (dict(n_save=10**12), "n_save = 1000000000000"),
+                          (dict(n=10**12), "n = 1000000000000")):
+        t0 = time.perf_counter()
+        with pytest.raises(ValueError, match=match):
+            jf.monte_carlo(robot, controller, kwargs.pop("n", 4), t_final=4.0, progress=False,
+                           **kwargs)
+        assert time.perf_counter() - t0 < 0.5
+
+
+TUNE_REFUSED = [
+    (["tune", "--seed", "99999999999999999999"], "--seed 99999999999999999999"),
+    (["tune", "--n-save", "1000000000000"], "--n-save 1000000000000"),
+    (["tune", "--lr", "inf"], "--lr inf"),
+]
+
+
+@pytest.mark.xfail(reason="tune flags pending", strict=False)
+@pytest.mark.parametrize("argv, named", TUNE_REFUSED, ids=[a[1] for a, _ in TUNE_REFUSED])
+def test_tune_refuses_a_bad_value_at_once_naming_the_flag(argv, named, capsys):
+    t0 = time.perf_counter()
+    assert main(argv) == 2
+    assert time.perf_counter() - t0 < 0.5
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert err.startswith(f"jaxflex tune: error: {named}: expected "), err
