@@ -22,7 +22,8 @@ _SHARED_GROUP = {"test_tuning": "test_gradients", "test_notebooks": "test_reprod
 # came last and ran alone: 1305 s, one core busy). Seconds per group, measured with
 # --durations in a fresh-cache run; the others follow in file order.
 _GROUP_COST = {"test_reproduce": 330, "test_gradients": 180, "test_montecarlo": 150,
-               "test_controllers": 140, "test_simulate": 120, "test_mechanics": 40}
+               "test_controllers": 140, "test_simulate": 120, "test_cli_end_to_end": 150,
+               "test_mechanics": 40}
 
 
 def pytest_collection_modifyitems(config, items):
