@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from helpers import RTOL_MODEL  # M, h, E, K against the quadrature Lagrangian
 
 import jaxflex as jf
 
 # ----------------------------------------------------------------------------- tolerances
-RTOL_MODEL = 1e-10  # M, h, E, K against the quadrature Lagrangian (max-norm relative)
 RTOL_SYMMETRY = 1e-13  # |M - M^T| / |M|
 RTOL_KINEMATICS = 1e-12  # positions, energies, momenta, centre of mass against the reference
 SIM_RTOL, SIM_ATOL = 1e-10, 1e-12  # tight integration tolerances for the invariants
