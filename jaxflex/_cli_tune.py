@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -41,40 +40,11 @@ _OBJECTIVE_HELP = (
 )
 
 
-def _int_in(low: int, high: int):
-    """An argparse ``type``: an integer in ``[low, high]``, else a one-line usage error."""
-
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if not low <= v <= high:
-            raise argparse.ArgumentTypeError(f"{v} is outside [{low}, {high}]")
-        return v
-
-    return parse
-
-
-def _finite_float(low: float = -math.inf, *, above: bool = False):
-    """An argparse ``type``: a finite float ``>= low`` (``> low`` with ``above``)."""
-
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{v} is not finite")
-        if v < low or (above and v == low):
-            raise argparse.ArgumentTypeError(f"{v} must be {'>' if above else '>='} {low:g}")
-        return v
-
-    return parse
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``tune`` on the ``jaxflex`` command's subparsers."""
+    from ._cli import finite_float, int_in_range, seed
+
+    positive = finite_float(0, low_open=True)
     parser = subparsers.add_parser(
         "tune",
         help="tune a stabilizer's gains (Q, R / Q_f, R_f / lambda, t_s, lambda_e) by "
@@ -95,47 +65,51 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     parser.add_argument("--stabilizer", choices=_STABILIZERS, default="composite",
                         help="the stabilizer whose gains are tuned")
-    parser.add_argument("--steps", type=_int_in(0, _MAX_STEPS), default=100, metavar="N",
+    parser.add_argument("--steps", type=int_in_range(0, _MAX_STEPS), default=100, metavar="N",
                         help="total optimizer steps (counting those before a --resume)")
-    parser.add_argument("--batch", type=_int_in(1, _MAX_BATCH), default=1, metavar="B",
+    parser.add_argument("--batch", type=int_in_range(1, _MAX_BATCH), default=1, metavar="B",
                         help="maneuvers per step: sample 0 is the nominal one, the others are "
                         "Monte Carlo samples (jaxflex montecarlo's scatter, seed --seed)")
-    parser.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
+    parser.add_argument("--seed", type=seed, default=0, metavar="S",
                         help="seed of the Monte Carlo stream the batches come from")
+    parser.add_argument("--fixed-batch", action="store_true",
+                        help="score the first batch at every step (a deterministic loss: "
+                        "allows --optimizer lbfgs with --batch > 1) instead of drawing new "
+                        "maneuvers at each step")
     parser.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
                         help="adam (normalized gradient, --lr) or lbfgs (optax.lbfgs with "
                         "its zoom line search; for --batch 1, whose loss is deterministic)")
-    parser.add_argument("--holdout", type=_int_in(0, _MAX_HOLDOUT), default=256, metavar="N",
+    parser.add_argument("--holdout", type=int_in_range(0, _MAX_HOLDOUT), default=256, metavar="N",
                         help="held-out Monte Carlo maneuvers to compare the untuned and the "
                         "tuned design on (0: none)")
-    parser.add_argument("--holdout-seed", type=_int_in(0, 2**32 - 1), default=None,
+    parser.add_argument("--holdout-seed", type=seed, default=None,
                         metavar="S", help="seed of the held-out maneuvers (default: --seed + 1 "
                         "modulo 2**32, a stream the tuner never draws from)")
     parser.add_argument("--out", metavar="DIR", default="tuned",
                         help="output folder (created if missing)")
     parser.add_argument("--resume", action="store_true",
                         help="continue from DIR/checkpoint (same options required)")
-    parser.add_argument("--t-final", type=_finite_float(0, above=True), default=20.0,
+    parser.add_argument("--t-final", type=positive, default=20.0,
                         metavar="S", help="simulated horizon of each maneuver, s")
-    parser.add_argument("--t-switch", type=_finite_float(0, above=True), default=5.0,
+    parser.add_argument("--t-switch", type=positive, default=5.0,
                         metavar="S", help="initial switching time, s (the paper's); tuned "
                         "within (0.05, 0.95) * t_final")
-    parser.add_argument("--lr", type=_finite_float(0, above=True), default=0.05,
+    parser.add_argument("--lr", type=positive, default=0.05,
                         metavar="RATE", help="Adam step size, in log-gain units (0.05 = about "
                         "5%% per step)")
-    parser.add_argument("--checkpoint-every", type=_int_in(1, _MAX_STEPS), default=10,
+    parser.add_argument("--checkpoint-every", type=int_in_range(1, _MAX_STEPS), default=10,
                         metavar="K", help="write a checkpoint every K steps (and at the end)")
-    parser.add_argument("--n-save", type=_int_in(2, _MAX_N_SAVE), default=101, metavar="N",
+    parser.add_argument("--n-save", type=int_in_range(2, _MAX_N_SAVE), default=101, metavar="N",
                         help="save points of each simulation of the loss (final state, peaks)")
-    parser.add_argument("--rtol", type=_finite_float(0, above=True), default=1e-7,
+    parser.add_argument("--rtol", type=positive, default=1e-7,
                         help="relative tolerance of the ODE solver (atol = rtol / 100)")
     parser.add_argument("--limits", choices=("untuned", "none"), default="untuned",
                         help="actuator limits of the penalty: the untuned design's own peak "
                         "|u_k| (the largest over the first batch), or none")
-    parser.add_argument("--limit-weight", type=_finite_float(0, above=True), default=1e6,
+    parser.add_argument("--limit-weight", type=positive, default=1e6,
                         metavar="W", help="weight of the limit penalty, 1/s, on the squared "
                         "relative excess (the switch's input jump lasts a few ms)")
-    parser.add_argument("--loss-from", type=_finite_float(0), default=None, metavar="S",
+    parser.add_argument("--loss-from", type=finite_float(0), default=None, metavar="S",
                         help="start of the scored window, s (default: the end of the "
                         "reference, tau = 5 s)")
     parser.add_argument("--printed-stiffness", action="store_true",
@@ -160,10 +134,11 @@ def _check_args(args) -> Path:
         raise UsageError(f"--rtol {args.rtol}: expected 0 < rtol < 1")
     if args.loss_from is not None and not args.loss_from < args.t_final:
         raise UsageError(f"--loss-from {args.loss_from}: expected 0 <= S < --t-final")
-    if args.optimizer == "lbfgs" and args.batch > 1:
+    if args.optimizer == "lbfgs" and args.batch > 1 and not args.fixed_batch:
         raise UsageError(
-            f"--optimizer lbfgs with --batch {args.batch}: a line search needs the "
-            "deterministic loss of --batch 1 (each step of a larger batch draws new maneuvers)"
+            f"--optimizer lbfgs with --batch {args.batch}: a line search needs a "
+            "deterministic loss: --batch 1 or --fixed-batch (otherwise each step draws new "
+            "maneuvers)"
         )
     out = Path(args.out)
     try:
@@ -247,7 +222,8 @@ def run(args) -> int:
                                 atol=args.rtol / 100)
     config = tuning.TuneConfig(
         stabilizer=args.stabilizer, options=options, t_switch=args.t_switch,
-        batch_size=args.batch, seed=args.seed, learning_rate=args.lr,
+        batch_size=args.batch, resample=not args.fixed_batch, seed=args.seed,
+        learning_rate=args.lr,
         checkpoint_every=args.checkpoint_every, optimizer_name=args.optimizer,
     )
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "

@@ -14,6 +14,7 @@ from ._plot_reproduce import plot_inputs as plot_inputs
 from ._plot_reproduce import plot_outputs as plot_outputs
 from ._plot_reproduce import plot_snapshots as plot_snapshots
 from ._plot_reproduce import plot_tip_deflections as plot_tip_deflections
+from ._plot_tuning import plot_holdout_histograms as plot_holdout_histograms
 from ._plot_tuning import plot_loss_history as plot_loss_history
 from ._plot_tuning import plot_maneuver_comparison as plot_maneuver_comparison
 

@@ -194,9 +194,13 @@ def test_random_search_improves_a_quadratic():
 def test_cli_refuses_bad_options_before_compiling(tmp_path, capsys):
     from jaxflex._cli import main
 
-    with pytest.raises(SystemExit) as exc:
-        main(["tune", "--stabilizer", "bogus"])
-    assert exc.value.code == 2
+    assert main(["tune", "--stabilizer", "bogus"]) == 2
+    assert "--stabilizer" in capsys.readouterr().err
+    for flag, value in (("--seed", "99999999999999999999"), ("--n-save", "1000000000000"),
+                        ("--lr", "inf"), ("--holdout", "-1"), ("--limit-weight", "nan")):
+        assert main(["tune", flag, value, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and flag in err[0] and value in err[0], err
     assert main(["tune", "--t-switch", "50", "--out", str(tmp_path)]) == 2
     assert "--t-switch" in capsys.readouterr().err
     assert main(["tune", "--resume", "--out", str(tmp_path / "new")]) == 2
@@ -246,7 +250,7 @@ def test_default_objective_scores_the_untuned_design_as_its_term_count():
         np.testing.assert_allclose(out[name], 1.0, rtol=1e-12)
     np.testing.assert_allclose(out["loss"], len(scored) - 1, rtol=1e-12)  # limit scores 0
     raw = tuner.untuned["terms"]
-    np.testing.assert_allclose(float(tuner.weights.elastic), 1 / raw["elastic"], rtol=1e-15)
+    np.testing.assert_allclose(float(tuner.weights.elastic), 1 / raw["elastic"], rtol=1e-10)
     # The limits are the untuned design's largest peaks over the evaluation batch.
     assert np.all(np.asarray(tuner.weights.u_limit) == np.asarray(tuner.untuned["peak_u"]))
 

@@ -16,8 +16,9 @@ NaN) is skipped: the parameters and optimizer state stay as they were, the count
 up and a log line says so.
 
 The result of a run is the last iterate whose scored runs kept every input within
-its limits (limit term exactly 0, see :mod:`tuning._loss`); with the deterministic
-loss of a batch of 1 it is the lowest-loss such iterate.
+its limits (limit term exactly 0, see :mod:`tuning._loss`); with a deterministic loss
+(a batch of 1, or a fixed batch: ``TuneConfig.resample=False``) it is the lowest-loss
+such iterate.
 
 Note on parameter uncertainty: jaxflex's controllers are computed from the robot
 being simulated, so a perturbed sample perturbs the plant and the controller's model
@@ -255,6 +256,10 @@ class TuneConfig:
             ``jax.vmap``-s the simulations.
         scatter: the perturbation model of samples 1..B-1, the one
             :func:`jaxflex.monte_carlo` uses (default ``jaxflex.Scatter()``).
+        resample: draw a new batch at every step (default; stochastic gradient over
+            the Monte Carlo stream), or use the evaluation batch (step 0's) at every
+            step: a fixed, deterministic batch loss (sample average approximation),
+            which a line search (L-BFGS) and the best-iterate selection need.
         seed: seed of the Monte Carlo stream the batches are drawn from.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
             the log-gains (0.05 = about 5% per step).
@@ -273,6 +278,7 @@ class TuneConfig:
     t_bounds: tuple[float, float] | None = None
     batch_size: int = 1
     scatter: jf.Scatter | None = None
+    resample: bool = True
     seed: int = 0
     learning_rate: float = 0.05
     switch_lr_scale: float = 0.1
@@ -349,11 +355,6 @@ class TuneResult:
 
 def _leaves_json(tree):
     return [np.asarray(x).tolist() for x in jax.tree.leaves(tree)]
-
-
-def _unit_weights(weights: LossWeights) -> LossWeights:
-    """Unit weights (every term scored as it is) with ``weights``'s window and limits."""
-    return weights.replace(tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
 
 
 class Tuner:
@@ -456,8 +457,15 @@ class Tuner:
         objective is normalized: step 0's batch (sample 0 nominal)."""
         return self.batch(0)
 
+    @property
+    def deterministic(self) -> bool:
+        """Whether every step scores the same batch (a batch of 1, or no resampling)."""
+        return self.config.batch_size == 1 or not self.config.resample
+
     def batch(self, step: int) -> jf.Sample:
         """The batch of step ``step`` (0-based; see the module docstring)."""
+        if not self.config.resample:
+            step = 0
         b = self.config.batch_size
         return draw_batch(self.robot, self.maneuver, b, seed=self.config.seed,
                           first_index=step * (b - 1), scatter=self.config.scatter)
@@ -488,12 +496,25 @@ class Tuner:
                              "its peaks cannot set the limits")
         unit = LossWeights(u_limit=u_limit, t_from=t_from).replace(
             tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
-        (loss, _), (_, g_w) = batch_value_and_grad((self.init_params, unit), batch,
-                                                   self.options)
-        terms = {k: float(v) for k, v in terms_from_weight_gradient(unit, g_w).items()}
+        terms = self._terms(unit, batch)
+        weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
+                                     limit_weight=limit_weight)
+        # The cost is a state of the ODE, so its weights enter the solver's error norm
+        # and the steps: the normalized terms come out at 1 +- a few 1e-12. A second
+        # pass rescales each weight by its term's ratio, after which the steps no longer
+        # move at that level and the untuned terms are 1 to round-off.
+        ratios = self._terms(weights, batch)
+        weights = weights.replace(**{
+            k: float(getattr(weights, k)) / ratios[k] if float(getattr(weights, k)) > 0 else 0.0
+            for k in ("tracking", "elastic", "effort", "terminal")})
         self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
-        return normalized_weights(terms, u_limit=u_limit, t_from=t_from,
-                                  limit_weight=limit_weight)
+        return weights
+
+    def _terms(self, weights: LossWeights, batch: jf.Sample) -> dict:
+        """The weighted terms of the untuned design under ``weights`` on ``batch``."""
+        (_, _), (_, g_w) = batch_value_and_grad((self.init_params, weights), batch,
+                                                self.options)
+        return {k: float(v) for k, v in terms_from_weight_gradient(weights, g_w).items()}
 
     # ------------------------------------------------------------ state
     def reset(self) -> None:
@@ -608,8 +629,7 @@ class Tuner:
         """Keep the selected iterate (module docstring) up to date."""
         if not feasible:
             return
-        deterministic = self.config.batch_size == 1
-        if not deterministic or loss < self.best[2]:
+        if not self.deterministic or loss < self.best[2]:
             self.best = (params, self.step_count, loss)
 
     def selected(self) -> tuple[TunableParams, int]:
