@@ -42,20 +42,60 @@ step budget, ``batch_max_steps`` (default ``1000 * t_final`` steps, at least 2,0
 at most ``max_steps``); a sample that runs out of it is set aside and simulated
 again ALONE, after the chunks, with the full ``max_steps``. Its result is the one
 that a batch without the budget would have given (the same solve; only the limit
-differs), so the results do not depend on the budget either; ``summary["timing"]``
-counts the re-runs and their time.
+differs: on one device the same steps, see "Determinism"); ``summary["timing"]`` counts
+the re-runs and their time.
+
+Determinism
+-----------
+What is guaranteed (tested on jaxlib 0.10, CPU), for the same ``seed``, ``n`` and
+options:
+
+* the samples (every drawn input, :attr:`MonteCarloResult.samples`) are bitwise
+  identical whatever the chunk size, the device count and the step budget;
+* on the same number of devices, the statuses and step counts are bitwise identical
+  whatever the chunk size (and so the padding of the last chunk): every sample takes
+  the same solver steps. On ONE device that holds whatever the step budget too (a
+  straggler finished alone takes exactly the steps the chunk would have). The
+  metrics and tip deflections, computed from the save times, agree to 1e-10
+  relative (3e-12 measured: the contractions after the solve still round by batch
+  shape);
+* across device counts (and for a straggler of a run on several devices, which is
+  finished on one), the statuses are identical and the metrics agree to the solver's
+  tolerance, not bitwise: step counts can differ by a few steps and the metrics in
+  about the 8th digit.
+
+Two things made the compiled arithmetic of a sample depend on its batch. XLA:CPU
+hands the vmapped right-hand side's small reductions to YNNPACK from a batch of about
+32 on, which sums in another order; the chunk program is compiled with that fusion
+off (``_CHUNK_COMPILER_OPTIONS``), so the chunk size no longer matters. And a
+program spread over several devices is partitioned (SPMD) before it is optimized:
+XLA fuses its operations differently from the one-device program, and LLVM's fused
+multiply-add contraction, always on in XLA:CPU, then rounds some products (those of
+the Cholesky substitutions, ``jaxflex._linalg``) once instead of twice. That is
+left as it is: the device count changes the last bits, which the adaptive step
+controller grows to the solver's tolerance.
 
 A sample whose simulation fails never aborts the batch: its metrics are NaN, its
 status (:class:`jaxflex.Status`) and the readable reason (:func:`jaxflex.status_message`)
-are reported, and it is counted in the summary. A sample whose drawn inputs are not
-finite is not simulated at all (the nominal problem runs in its slot, so that no NaN
-reaches the solver, where a NaN state makes the adaptive controller reject steps
-until ``max_steps`` while the whole vmapped batch waits); it is reported as
-``NONFINITE`` with that reason. Known limit: the LQR checks its result with
+are reported, and it is counted in the summary. Three statuses mark a sample that was
+NOT simulated, checked in this order before its LQR and its simulation; its
+``num_steps`` is ``NOT_SIMULATED`` (-1) and its metrics and tip deflections are NaN:
+
+* ``INVALID_INPUT``: a drawn input (state, target or robot parameter) is NaN or inf;
+* ``NONPHYSICAL``: a drawn robot parameter is out of its physical range (masses,
+  platform inertia and size, link lengths and stiffnesses EI must be > 0; hub and
+  payload masses and damping ratios >= 0);
+* ``GAINS_FAILED``: the controller's gains came out non-finite (the LQR's Riccati
+  solve failed for the drawn robot and target).
+
+The nominal problem runs in the slot of the first two (so that no NaN or negative mass
+reaches the LQR or the solver, where a NaN state makes the adaptive controller reject
+steps until ``max_steps`` while the whole vmapped batch waits); a sample with
+non-finite gains is not integrated at all. Known limit: the LQR checks its result with
 ``eqx.error_if``; jaxflex asks equinox for ``EQX_ON_ERROR=nan`` (a failed Riccati
 solve then gives NaN gains and the sample fails alone), but if equinox was imported
-before jaxflex, or ``EQX_ON_ERROR=raise`` is set, a sample with finite inputs whose
-Riccati solve fails raises for the whole batch.
+before jaxflex, or ``EQX_ON_ERROR=raise`` is set, a sample with finite, physical inputs
+whose Riccati solve fails raises for the whole batch.
 
 GPU and several hosts
 ---------------------
@@ -68,13 +108,15 @@ hosts, every host draws the same chunk (samples and gains, on its default device
 they depend on ``(seed, index)`` only), ``jax.make_array_from_callback`` hands each
 device its slice, each device simulates it, and the results are
 gathered to every host with ``multihost_utils.process_allgather``. Because the
-samples depend on ``(seed, index)`` only, the answer is the same on 1 CPU, 8 GPUs
-or 4 hosts.
+samples depend on ``(seed, index)`` only, the samples are the same on 1 CPU, 8 GPUs
+or 4 hosts, and the results agree as "Determinism" says (bitwise only for the same
+device count; GPUs were not measured).
 """
 
 from __future__ import annotations
 
 import abc
+import os
 import time
 from collections.abc import Sequence
 
@@ -91,7 +133,7 @@ from ._maneuver import Maneuver
 from ._metrics import Metrics, metric_names, trajectory_metrics
 from ._robot import Robot, validate_robot
 from ._simulate import DEFAULT_MAX_STEPS, Status, simulate, status_message
-from ._xla import FORWARD_COMPILER_OPTIONS
+from ._xla import FORWARD_COMPILER_OPTIONS, jaxlib_version
 
 __all__ = [
     "AbstractScatter",
@@ -105,7 +147,59 @@ __all__ = [
 ]
 
 _BATCH = "batch"  # the mesh axis name
-_INVALID = " (a sampled input was non-finite: the sample was not simulated)"
+
+#: ``MonteCarloResult.num_steps`` of a sample that was not simulated (its status is
+#: ``INVALID_INPUT``, ``NONPHYSICAL`` or ``GAINS_FAILED``).
+NOT_SIMULATED = -1
+
+#: Robot parameters that must be > 0 and those that must be >= 0 (jaxflex.validate_robot's
+#: ranges), checked for every drawn sample before its LQR and its simulation.
+_POSITIVE = ("platform_mass", "platform_inertia", "platform_size", "link_mass", "link_length",
+             "EI")
+_NON_NEGATIVE = ("hub_mass", "damping_ratio", "payload_mass")
+
+
+def _all_finite(tree):
+    """Whether every floating-point leaf of ``tree`` is finite (a traced bool)."""
+    leaves = [x for x in jax.tree.leaves(tree) if eqx.is_inexact_array(x)]
+    if not leaves:
+        return jnp.array(True)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def _physical(robot: Robot):
+    """Whether every parameter of ``robot`` is in its physical range (a traced bool)."""
+    checks = [jnp.all(getattr(robot, name) > 0) for name in _POSITIVE]
+    checks += [jnp.all(getattr(robot, name) >= 0) for name in _NON_NEGATIVE]
+    return jnp.all(jnp.stack(checks))
+
+
+def _chunk_compiler_options() -> dict | None:
+    """The forward options plus the one that makes a sample's arithmetic batch-blind.
+
+    From a batch of about 32 samples on, XLA:CPU (jaxlib 0.10) hands the vmapped
+    right-hand side's small reductions (the ``sum(A * x, -1)`` products of
+    ``jaxflex._linalg.matvec``) to YNNPACK, whose vectorized reduction adds in another
+    order than the loop it replaces: the same sample gives another last bit in a chunk
+    of 32 than in a chunk of 8, or on two devices (16 each), and the adaptive step
+    controller grows that into other step counts. With YNNPACK fusion off
+    (``xla_cpu_experimental_ynn_fusion_type=""``) every operation of the simulation
+    program computes each sample alone, in an order that does not depend on the batch,
+    so chunk size and device count change nothing. Set for jaxlib 0.10, where it was
+    verified (XLA rejects an option it does not know), and not where the user's own
+    ``XLA_FLAGS`` names the flag.
+    """
+    options = dict(FORWARD_COMPILER_OPTIONS or {})
+    version = jaxlib_version()
+    flag = "xla_cpu_experimental_ynn_fusion_type"
+    if version is not None and (0, 10) <= version < (0, 11) and flag not in os.environ.get(
+            "XLA_FLAGS", ""):
+        options[flag] = ""
+    return options or None
+
+
+#: Compiler options of the per-chunk simulation program (see _chunk_compiler_options).
+_CHUNK_COMPILER_OPTIONS = _chunk_compiler_options()
 
 
 def _f64(x):
@@ -395,10 +489,58 @@ def save_npz(result: MonteCarloResult, path) -> None:
 # ------------------------------------------------------------------------------ driver
 
 
-def _check_int(name, value, minimum):
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} = {value!r}; expected an integer >= {minimum}")
+#: Seeds are 32-bit: ``jax.random.key`` takes ``0 <= seed < 2**32``.
+SEED_LIMIT = 2**32
+#: Most save times per sample (``n_save``); far more than any plot needs.
+MAX_N_SAVE = 1_000_000
+#: Most samples of one call: results are gathered on the host, a few kB per sample.
+MAX_N = 100_000_000
+
+
+def _check_int(name, value, minimum, maximum=None):
+    if (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum
+            or (maximum is not None and value > maximum)):
+        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise ValueError(f"{name} = {value!r}; expected an integer {bound}")
     return int(value)
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to this process (Linux ``MemAvailable``), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _check_sizes(robot: Robot, n: int, chunk: int, simulate_kwargs: dict, save_tips: bool):
+    """Refuse ``n``/``n_save`` whose records cannot fit, before anything compiles.
+
+    A chunk program holds ``chunk * n_save`` saved states (z, zd, xs, u, outputs: about
+    ``3 n + 3 p + m`` floats each) and the host gathers ``n * n_save * N`` tip deflections
+    (``save_tips``); both must fit in the memory available now.
+    """
+    _check_int("n", n, 1, MAX_N)
+    n_save = simulate_kwargs.get("n_save", 201)
+    if simulate_kwargs.get("ts") is None:
+        n_save = _check_int("n_save", n_save, 2, MAX_N_SAVE)
+    else:
+        n_save = int(np.size(simulate_kwargs["ts"]))
+    per_state = 8 * (3 * robot.n + 3 * robot.p + robot.m)
+    need = min(chunk, n) * n_save * per_state + (n * n_save * robot.n_links * 8 if save_tips
+                                                 else 0)
+    available = _available_memory()
+    if available is not None and need > available:
+        raise ValueError(
+            f"n_save = {n_save} with n = {n} and chunk = {min(chunk, n)} needs about "
+            f"{need / 2**30:.3g} GiB for the saved states; expected at most the "
+            f"{available / 2**30:.3g} GiB available (lower n_save, chunk or n, or pass "
+            "save_tips=False)"
+        )
 
 
 def _global_array(host: np.ndarray, sharding) -> Array:
@@ -468,14 +610,21 @@ def _make_prepare_fn(static):
         robot, maneuver, controller, scatter = eqx.combine(params, static)
         key = jax.random.fold_in(jax.random.key(seed), index)
         drawn = scatter.sample(key, robot, maneuver)
-        # A sample with a non-finite input is not simulated: the nominal problem runs in
-        # its place (no NaN reaches the solver or the LQR) and it is reported NONFINITE.
-        leaves = jax.tree.leaves(eqx.filter(drawn, eqx.is_inexact_array))
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        # A sample whose inputs are non-finite or non-physical is not simulated: the
+        # nominal problem runs in its place (no NaN or negative mass reaches the LQR or
+        # the solver) and its code says why. So does a sample whose gains come out
+        # non-finite (its simulation does not start: jaxflex.simulate integrates no
+        # sample with non-finite gains).
+        finite = _all_finite(drawn)
+        physical = _physical(drawn.robot)
         fallback = Sample(robot=robot, maneuver=_fill_like(maneuver, drawn.maneuver, robot))
-        safe = _where(finite, drawn, fallback)
+        safe = _where(finite & physical, drawn, fallback)
         gains = controller.prepare(safe.robot, safe.maneuver)
-        return drawn, finite, safe, gains
+        code = jnp.where(~finite, Status.INVALID_INPUT,
+                         jnp.where(~physical, Status.NONPHYSICAL,
+                                   jnp.where(~_all_finite(gains), Status.GAINS_FAILED,
+                                             Status.OK)))
+        return drawn, code.astype(jnp.int32), safe, gains
 
     # lax.map, not vmap: a vmapped LQR makes batched LAPACK calls, and jaxlib runs two
     # of them at once on a 2-thread pool into a deadlock even on ONE device (seen with
@@ -492,18 +641,20 @@ def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
     """The jitted chunk program: samples and gains (B,) -> per-sample outputs, sharded
     over ``mesh``."""
 
-    def one(finite, safe, gains, params):
+    def one(code, safe, gains, params):
         controller = eqx.combine(params, static)[2]
         traj = simulate(safe.robot, safe.maneuver, Prepared(controller, gains), t_final,
                         throw=False, **simulate_kwargs)
-        status = jnp.where(finite, traj.status, Status.NONFINITE).astype(jnp.int32)
+        simulated = code == Status.OK
+        status = jnp.where(simulated, traj.status, code).astype(jnp.int32)
         traj = eqx.tree_at(lambda t: t.status, traj, status)
         metrics = trajectory_metrics(safe.robot, safe.maneuver, traj)
-        tips = jnp.where(finite, traj.tip_deflection, jnp.nan) if save_tips else None
-        return metrics, status, traj.num_steps, tips, traj.ts
+        tips = jnp.where(simulated, traj.tip_deflection, jnp.nan) if save_tips else None
+        steps = jnp.where(simulated, traj.num_steps, NOT_SIMULATED)
+        return metrics, status, steps, tips, traj.ts
 
-    def local(finite, safe, gains, params):
-        return jax.vmap(one, in_axes=(0, 0, 0, None))(finite, safe, gains, params)
+    def local(code, safe, gains, params):
+        return jax.vmap(one, in_axes=(0, 0, 0, None))(code, safe, gains, params)
 
     sharded = jax.shard_map(
         local,
@@ -513,7 +664,7 @@ def _make_chunk_fn(static, t_final, save_tips, simulate_kwargs, mesh):
         out_specs=PartitionSpec(_BATCH),
         check_vma=False,
     )
-    return jax.jit(sharded, compiler_options=FORWARD_COMPILER_OPTIONS)
+    return jax.jit(sharded, compiler_options=_CHUNK_COMPILER_OPTIONS)
 
 
 def monte_carlo(
@@ -540,7 +691,8 @@ def monte_carlo(
             and target inside the simulation (e.g. ``jaxflex.paper_controller(robot)``).
         n: number of samples.
         maneuver: the nominal maneuver; default ``jaxflex.Maneuver.paper()``.
-        seed: the random seed; sample ``i`` uses ``fold_in(key(seed), i)``.
+        seed: the random seed, ``0 <= seed < 2**32``; sample ``i`` uses
+            ``fold_in(key(seed), i)``.
         t_final: end time of every simulation, s.
         chunk: samples per compiled batch (rounded up to a multiple of the device
             count; smaller when ``n`` is smaller). Memory grows with it.
@@ -555,12 +707,20 @@ def monte_carlo(
             2,000, at most ``max_steps``; ``batch_max_steps >= max_steps`` turns the
             re-runs off.
         **simulate_kwargs: passed to :func:`jaxflex.simulate` (``n_save``, ``rtol``,
-            ``atol``, ``solver``, ``dt``, ``max_steps``, ...).
+            ``atol``, ``solver``, ``dt``, ``max_steps``, ...). ``n_save`` is at most
+            ``MAX_N_SAVE``, and the per-sample records that come back to the host
+            (``n * n_save`` states' worth with ``save_tips``) must fit in memory.
 
     Returns:
         A :class:`MonteCarloResult`; ``summary["timing"]`` holds the compile and run
         times (wall clock and process CPU, s) and the throughput (maneuvers/s of wall
-        clock after compilation).
+        clock after compilation), ``summary["sharding"]`` how a chunk was laid out
+        over this process's devices (``[device id, samples]`` per shard). Results are
+        reproducible as the module's
+        "Determinism" section says: the samples bitwise everywhere; on the same
+        number of devices the statuses and step counts bitwise and the metrics to
+        1e-10, whatever the chunk size; across device counts the metrics to the
+        solver's tolerance.
 
     Raises:
         ValueError: malformed arguments (before anything is compiled or integrated).
@@ -573,7 +733,7 @@ def monte_carlo(
                          "(e.g. jaxflex.paper_controller(robot))")
     n = _check_int("n", n, 1)
     chunk = _check_int("chunk", chunk, 1)
-    seed = _check_int("seed", seed, 0)
+    seed = _check_int("seed", seed, 0, SEED_LIMIT - 1)
     if not (isinstance(t_final, (int, float, np.integer, np.floating)) and t_final > 0):
         raise ValueError(f"t_final = {t_final!r}; expected a positive number of seconds")
     t_final = float(t_final)
@@ -596,6 +756,7 @@ def monte_carlo(
     if "throw" in simulate_kwargs:
         raise ValueError("throw is not an option of monte_carlo: failed samples are reported")
     max_steps = _check_int("max_steps", simulate_kwargs.pop("max_steps", DEFAULT_MAX_STEPS), 1)
+    _check_sizes(robot, n, chunk, simulate_kwargs, save_tips)
     if batch_max_steps is None:
         batch_max_steps = min(max_steps, max(2_000, int(np.ceil(1_000 * t_final))))
     batch_max_steps = min(_check_int("batch_max_steps", batch_max_steps, 1), max_steps)
@@ -667,9 +828,9 @@ def monte_carlo(
     stragglers = []  # (index, inputs of the sample, leading axis 1) out of step budget
 
     def fetch(pending):
-        c, (drawn, finite), inputs, out, count = pending
+        c, drawn, inputs, out, count = pending
         metrics, status, num_steps, tips, ts = _to_host(out)
-        outputs.append((drawn, metrics, status, ~finite, num_steps, tips, ts))
+        outputs.append((drawn, metrics, status, num_steps, tips, ts))
         if batch_max_steps < max_steps:
             for i in np.flatnonzero(np.asarray(status)[:count] == Status.MAX_STEPS):
                 stragglers.append((c * size + int(i),
@@ -680,19 +841,22 @@ def monte_carlo(
         # The draw runs on this process's default device (every process draws the same
         # chunk: the samples depend on (seed, index) only); the simulation is spread
         # over the mesh.
-        drawn, finite, safe, gains = jax.device_get(draw(indices_of(c), seed_host, params))
-        inputs = (finite, safe, gains)
-        out = sim(*jax.tree.map(lambda x: _global_array(np.asarray(x), batch_sharding),
-                                inputs), params_dev)
+        drawn, code, safe, gains = jax.device_get(draw(indices_of(c), seed_host, params))
+        inputs = (code, safe, gains)
+        placed = jax.tree.map(lambda x: _global_array(np.asarray(x), batch_sharding), inputs)
+        if c == 0:  # how a chunk is laid out: (device id, samples) per shard
+            layout = [[int(s.device.id), int(s.data.shape[0])]
+                      for s in placed[0].addressable_shards]
+        out = sim(*placed, params_dev)
         if pending is not None:  # fetch the previous chunk while this one runs
             fetch(pending)
-        pending = (c, (drawn, finite), inputs, out, min(size, n - c * size))
+        pending = (c, drawn, inputs, out, min(size, n - c * size))
     fetch(pending)
     run_s, run_cpu_s = time.perf_counter() - t1, time.process_time() - c1
     bar.close()
 
     merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outputs)
-    drawn, metrics, status, invalid, num_steps, tips, ts = merged
+    drawn, metrics, status, num_steps, tips, ts = merged
 
     # The stragglers, one at a time with the full step limit, on a device of this
     # process (with several hosts, each host re-runs them: its inputs are the same).
@@ -717,15 +881,14 @@ def monte_carlo(
                 jax.tree.map(lambda a, b: a.__setitem__(index, b[0]), merged_leaves, new)
     rerun_s = time.perf_counter() - t2
     status = np.asarray(status, dtype=np.int32)
-    reasons = tuple(
-        status_message(s) + (_INVALID if bad else "") for s, bad in zip(status, invalid)
-    )
+    reasons = tuple(status_message(s) for s in status)
     summary = summarize(metrics, status, reasons, robot)
     summary.update(
         seed=seed,
         t_final=t_final,
         chunk=size,
         devices=[str(d) for d in devices],
+        sharding=layout,
         timing={
             "compile_s": compile_s,
             "compile_cpu_s": compile_cpu_s,

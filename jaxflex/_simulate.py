@@ -50,6 +50,11 @@ class Status(enum.IntEnum):
     NONFINITE = 2  # the state became NaN or inf
     SINGULAR = 3  # the inverse controller's decoupling matrix D became singular
     SOLVER_FAILED = 4  # any other diffrax failure (e.g. step size underflow)
+    # Outcomes of a batch sample that was NOT simulated (jaxflex.monte_carlo reports
+    # them with num_steps = -1): its inputs were refused before the integration.
+    INVALID_INPUT = 5  # a drawn input (state, target or parameter) was NaN or inf
+    NONPHYSICAL = 6  # a drawn parameter was out of its physical range (e.g. a mass <= 0)
+    GAINS_FAILED = 7  # the controller's gains came out non-finite (Riccati solve failed)
 
 
 _MESSAGES = {
@@ -60,12 +65,30 @@ _MESSAGES = {
     Status.SINGULAR: "the decoupling matrix D = C0 M^-1 E1 of the inverse controller became "
     "singular (condition number > 1e12)",
     Status.SOLVER_FAILED: "the ODE solver failed (step size underflow or solver breakdown)",
+    Status.INVALID_INPUT: "a drawn input was non-finite (NaN or inf): the sample was not "
+    "simulated",
+    Status.NONPHYSICAL: "a drawn parameter is not physical (a mass, inertia, size, length or "
+    "stiffness EI <= 0, or a hub mass, payload mass or damping ratio < 0): the sample was "
+    "not simulated",
+    Status.GAINS_FAILED: "the controller's gains came out non-finite (the LQR's Riccati solve "
+    "failed): the sample was not simulated",
 }
 
 
 def status_message(code) -> str:
-    """Readable reason for a :class:`Status` code."""
-    return _MESSAGES[Status(int(code))]
+    """Readable reason for a :class:`Status` code (an integer, a NumPy or JAX integer scalar).
+
+    Raises:
+        ValueError: ``code`` is not an integer, or no :class:`Status` has that value.
+    """
+    value = np.asarray(code) if not isinstance(code, (bool, str)) else None
+    if value is None or value.ndim != 0 or not np.issubdtype(value.dtype, np.integer):
+        raise ValueError(f"code = {code!r}; expected an integer Status code, one of "
+                         f"{[int(s) for s in Status]}")
+    if int(value) not in _MESSAGES:
+        raise ValueError(f"code = {int(value)}; expected a Status code, one of "
+                         f"{[int(s) for s in Status]}")
+    return _MESSAGES[Status(int(value))]
 
 
 class SimulationError(RuntimeError):

@@ -1,12 +1,17 @@
 """Monte Carlo runner, metrics, plots and CLI (lean: 4 compiled programs in all).
 
-One compiled chunk program in this process (n = 8 in one chunk of 8, with a step
+One compiled chunk program in this process (n = 40 in one chunk of 40, with a step
 budget per sample of ``BATCH_CAP`` that sends some samples to the one-sample re-run
-program) and two in a subprocess with two host CPU devices (chunk 4 on one device;
-chunk 4 over two devices; no budget), started first so the compilations overlap.
-The two runs agreeing shows that the re-runs give what the batch would have. A
-distribution that poisons some samples (NaN stiffness, so their solve never
-finishes) checks that failures are reported per sample and never abort the batch.
+program) and two in a subprocess with two host CPU devices (chunk 8 on one device;
+chunk 8 over two devices; no budget), started first so the compilations overlap. A
+chunk of 40 is past the batch size (about 32) from which XLA:CPU would hand the
+right-hand side's reductions to YNNPACK, so the bitwise agreement of the two
+one-device runs (statuses, step counts) shows that neither the chunk size nor the
+re-runs change the solve; the
+two-device run agrees to the solver's tolerance (the guarantee of monte_carlo's
+"Determinism" section). A distribution that poisons some samples (NaN stiffness,
+negative stiffness, a stiff arm whose solve never finishes) checks that failures are
+reported per sample, truthfully, and never abort the batch.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ from jaxflex._montecarlo import (
 HERE = Path(__file__).resolve().parent
 
 # One configuration for every run (each distinct configuration compiles separately).
-N, SEED, T_FINAL = 8, 1, 0.5
+N, SEED, T_FINAL = 40, 1, 0.5
 KW = dict(n_save=11, rtol=1e-6, atol=1e-9, max_steps=1000)
 STABILIZER, T_SWITCH = "composite", 0.25
 TOL = dict(rtol=1e-9, atol=1e-12)  # same samples computed in differently shaped batches
@@ -51,10 +56,11 @@ BATCH_CAP = 190
 class PoisonedScatter(AbstractScatter):
     """The default scatter, but some samples are poisoned.
 
-    A draw ``v ~ U(0, 1)`` per sample: ``v < 0.2`` gets EI = NaN (an invalid input:
-    reported NONFINITE without being simulated); ``0.2 <= v < 0.45`` gets a 400 times
-    stiffer arm (20 times higher frequencies: its adaptive solve runs out of steps,
-    MAX_STEPS, while the others finish).
+    A draw ``v ~ U(0, 1)`` per sample: ``v < 0.1`` gets EI = NaN (an invalid input:
+    INVALID_INPUT, not simulated); ``0.1 <= v < 0.2`` gets a negative EI (NONPHYSICAL,
+    not simulated); ``0.2 <= v < 0.4`` gets a 400 times stiffer arm (20 times higher
+    frequencies: its adaptive solve runs out of steps, MAX_STEPS, while the others
+    finish).
     """
 
     base: Scatter
@@ -62,8 +68,9 @@ class PoisonedScatter(AbstractScatter):
     def sample(self, key, robot, maneuver):
         drawn = self.base.sample(key, robot, maneuver)
         v = jax.random.uniform(jax.random.fold_in(key, 7919))
-        EI = jnp.where(v < 0.2, jnp.nan, jnp.where(v < 0.45, 400.0, 1.0) * drawn.robot.EI)
-        return eqx.tree_at(lambda s: s.robot.EI, drawn, EI)
+        factor = jnp.where(v < 0.1, jnp.nan, jnp.where(v < 0.2, -1.0,
+                                                       jnp.where(v < 0.4, 400.0, 1.0)))
+        return eqx.tree_at(lambda s: s.robot.EI, drawn, factor * drawn.robot.EI)
 
 
 def problem():
@@ -88,7 +95,8 @@ _SUBPROCESS = textwrap.dedent(
     assert len(jax.devices()) == 2, jax.devices()
     out = {{}}
     for name, devices in (("one", jax.devices()[:1]), ("two", jax.devices())):
-        r = t.run(chunk=4, devices=devices)
+        r = t.run(chunk=8, devices=devices)
+        out[name + "_sharding"] = np.asarray(r.summary["sharding"])
         out[name + "_status"] = r.status
         out[name + "_steps"] = r.num_steps
         out[name + "_tip"] = r.metrics.peak_tip_deflection
@@ -118,7 +126,7 @@ def two_devices(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def result(two_devices) -> MonteCarloResult:
-    return run(chunk=8, batch_max_steps=BATCH_CAP)
+    return run(chunk=N, batch_max_steps=BATCH_CAP)
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -197,29 +205,39 @@ def test_statuses_failures_and_summary(result):
     bad = ~result.ok
     EI = np.asarray(result.samples.robot.EI)[:, 0]
     invalid = np.isnan(EI)
+    negative = EI < 0
     stiff = EI > 1000.0
-    assert invalid.any() and stiff.any() and result.ok.any(), "choose a SEED with all three"
-    np.testing.assert_array_equal(bad, invalid | stiff)
-    assert np.all(result.status[invalid] == jf.Status.NONFINITE)
+    assert invalid.any() and negative.any() and stiff.any() and result.ok.any(), \
+        "choose a SEED with all four"
+    np.testing.assert_array_equal(bad, invalid | negative | stiff)
+    assert np.all(result.status[invalid] == jf.Status.INVALID_INPUT)
+    assert np.all(result.status[negative] == jf.Status.NONPHYSICAL)
     assert np.all(result.status[stiff] == jf.Status.MAX_STEPS)
+    # A sample that was not simulated reports no step count; the others their own.
+    not_simulated = invalid | negative
+    assert np.all(result.num_steps[not_simulated] == -1)
+    assert np.all(result.num_steps[~not_simulated] > 0)
     for leaf in jax.tree.leaves(result.metrics):  # NaN metrics for the failures only
         leaf = np.asarray(leaf)
         assert np.all(np.isnan(leaf[bad]))
         assert not np.any(np.isnan(leaf[~bad]))
     for i in range(N):
-        assert result.reasons[i].startswith(jf.status_message(result.status[i]))
-        assert ("non-finite" in result.reasons[i]) == invalid[i]
+        assert result.reasons[i] == jf.status_message(result.status[i])
+        assert ("not simulated" in result.reasons[i]) == not_simulated[i]
+        assert "diverged" not in result.reasons[i]
     assert [i for i, _ in result.failures] == list(np.flatnonzero(bad))
     s = result.summary
     assert sum(s["counts"].values()) == N
     assert s["counts"]["OK"] == int(result.ok.sum())
     assert s["counts"]["MAX_STEPS"] == int(stiff.sum())
-    assert s["counts"]["NONFINITE"] == int(invalid.sum())
+    assert s["counts"]["INVALID_INPUT"] == int(invalid.sum())
+    assert s["counts"]["NONPHYSICAL"] == int(negative.sum())
+    assert s["counts"]["NONFINITE"] == 0
     # The stiff samples and some good ones ran out of the chunk's step budget and were
     # finished alone (the good ones OK: the agreement with the subprocess's unbudgeted
     # runs is checked below).
     assert s["timing"]["batch_max_steps"] == BATCH_CAP
-    assert int(stiff.sum()) < s["timing"]["n_rerun"] < int((~invalid).sum())
+    assert int(stiff.sum()) < s["timing"]["n_rerun"] < int((~not_simulated).sum())
     assert [f["index"] for f in s["failures"]] == list(np.flatnonzero(bad))
     tip = s["metrics"]["peak_tip_deflection[link1]"]
     assert tip["n_finite"] == int(result.ok.sum())
@@ -246,24 +264,42 @@ def test_samples_lie_in_the_scatter(result):
 
 
 def test_same_seed_same_results_whatever_chunk_and_devices(result, two_devices):
+    """monte_carlo's "Determinism" guarantee, exactly: the samples are bitwise the same
+    everywhere; on one device the statuses and step counts are bitwise the same whatever
+    the chunk size and the step budget, the metrics to 1e-10; on two devices the
+    statuses are the same and the metrics agree to the solver's tolerance."""
     proc, path = two_devices
     log, _ = proc.communicate(timeout=900)
     assert proc.returncode == 0, log[-3000:]
     sub = np.load(path)
-    assert int(sub["one_chunk"]) == 4 and int(sub["two_chunk"]) == 4
-    for name in ("one", "two"):  # chunk 4 (1 or 2 devices) against chunk 8 (1 device)
+    assert result.summary["chunk"] == N and result.summary["timing"]["n_rerun"] > 0
+    assert int(sub["one_chunk"]) == 8 and int(sub["two_chunk"]) == 8
+    # The work was split: each chunk's inputs were laid out over both devices, one
+    # half each, and the one-device run kept all of it on its one device.
+    assert sub["two_sharding"].tolist() == [[0, 4], [1, 4]]
+    assert sub["one_sharding"].tolist() == [[0, 8]]
+    for name in ("one", "two"):
+        np.testing.assert_array_equal(sub[f"{name}_y0"], result.samples.maneuver.y0)
+        np.testing.assert_array_equal(sub[f"{name}_EI"], result.samples.robot.EI)
         np.testing.assert_array_equal(sub[f"{name}_status"], result.status)
-        np.testing.assert_array_equal(sub[f"{name}_steps"], result.num_steps)
-        np.testing.assert_allclose(sub[f"{name}_y0"], result.samples.maneuver.y0, **TOL)
-        np.testing.assert_allclose(sub[f"{name}_EI"], result.samples.robot.EI, **TOL)
-        np.testing.assert_allclose(sub[f"{name}_tip"], result.metrics.peak_tip_deflection,
-                                   **TOL)
-        np.testing.assert_allclose(sub[f"{name}_energy"], result.metrics.residual_energy,
-                                   **TOL)
+    # one device, chunk 8 and no budget against chunk 40 with re-runs: the same solver
+    # steps, bit for bit; the metrics, computed from the save times, to 1e-10
+    # (measured 3e-12: the tip deflections' contraction rounds by batch shape)
+    np.testing.assert_array_equal(sub["one_steps"], result.num_steps)
+    np.testing.assert_allclose(sub["one_tip"], result.metrics.peak_tip_deflection, rtol=1e-10)
+    np.testing.assert_allclose(sub["one_energy"], result.metrics.residual_energy, rtol=1e-10)
+    # two devices: the solver's tolerance (rtol 1e-6 here; measured gaps ~1e-8)
+    ok = result.ok
+    np.testing.assert_allclose(sub["two_tip"][ok], result.metrics.peak_tip_deflection[ok],
+                               rtol=1e-6)
+    np.testing.assert_allclose(sub["two_energy"][ok], result.metrics.residual_energy[ok],
+                               rtol=1e-6)
+    steps, two = result.num_steps[ok], sub["two_steps"][ok]
+    assert np.all(np.abs(two - steps) <= 0.02 * steps)
 
 
 def test_another_seed_reuses_the_compiled_program(result):
-    again = run(chunk=8, seed=SEED + 1, batch_max_steps=BATCH_CAP)
+    again = run(chunk=N, seed=SEED + 1, batch_max_steps=BATCH_CAP)
     assert again.summary["timing"]["compile_s"] < 1.0  # cache hit: nothing recompiled
     assert not np.allclose(again.samples.maneuver.y0, result.samples.maneuver.y0)
 
@@ -309,7 +345,7 @@ def test_cli(result, tmp_path, monkeypatch, capsys):
     assert cli_main(["montecarlo", "--n", "4", "--t-final", "2", "--out", str(tmp_path)]) == 2
     assert "--t-switch" in capsys.readouterr().err  # 5 s default switch after t_final
     assert cli_main(["montecarlo", "--n", "4", "--batch-max-steps", "0"]) == 2
-    assert "--batch-max-steps = 0" in capsys.readouterr().err
+    assert "--batch-max-steps 0: expected" in capsys.readouterr().err
     # the writing path, with the simulation replaced by the fixture's result
     seen = {}
 
@@ -332,4 +368,4 @@ def test_cli(result, tmp_path, monkeypatch, capsys):
     assert summary["options"]["seed"] == 5
     assert summary["options"]["batch_max_steps"] == BATCH_CAP  # the fixture's, as run
     printed = capsys.readouterr().out
-    assert "MAX_STEPS" in printed and "NONFINITE" in printed
+    assert "MAX_STEPS" in printed and "INVALID_INPUT" in printed
