@@ -179,11 +179,9 @@ def test_status_message_of_every_status():
     assert len({jf.status_message(s) for s in jf.Status}) == len(jf.Status)
 
 
-@pytest.mark.xfail(strict=True, reason="status_message (jaxflex/_simulate.py) raises Python's "
-                   "bare enum error or accepts a float; its owner adds the check")
-@pytest.mark.parametrize("bad", [99, -1, 2.5, float("nan"), "ok"])
+@pytest.mark.parametrize("bad", [99, -1, 2.5, float("nan"), "ok", True, np.arange(2)])
 def test_status_message_rejects_an_unknown_code(bad):
-    with pytest.raises(ValueError, match=r"\bcode\b.*expected"):
+    with pytest.raises(ValueError, match=r"^code = .*; expected .*Status code, one of \[0, 1"):
         jf.status_message(bad)
 
 
