@@ -114,6 +114,10 @@ def __getattr__(name):
         import importlib
 
         return importlib.import_module(".plot", __name__)
+    if name == "explore":  # the notebook explorer needs ipywidgets and matplotlib
+        from ._explore import explore
+
+        return explore
     raise AttributeError(f"module 'jaxflex' has no attribute {name!r}")
 
 

@@ -1,0 +1,88 @@
+"""Redraw time of the explorer (``jaxflex.explore``) after its first compile.
+
+Builds the explorer headless (``sync=True``), lets its first run compile, then moves
+one control after another (each a change of value, as a click would) and times each
+redraw: the simulation with its analysis (the explorer's own figure, as its status
+line reports it), the drawing of the figure, and the whole change (wall and CPU
+time of this process). It also counts the compiled programs traced during the
+changes (0 expected).
+
+Example::
+
+    python benchmarks/bench_explore.py             # the paper robot, 20 s horizon
+    python benchmarks/bench_explore.py --small     # 1 link, 1 mode, 5 s horizon
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import numpy as np
+
+#: The changes timed, in order (control name, value); each is a change of value.
+CHANGES = (("t_switch", 6.0), ("lambda_e", 1.5), ("log_q", 1.0), ("log_r", -1.0),
+           ("mass", 1.2), ("EI", 0.8), ("payload", 2.0), ("tau", 4.0), ("t_switch", 5.0),
+           ("lambda_e", 1.0))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--small", action="store_true",
+                    help="a 1-link, 1-mode robot on a 2 s maneuver, 5 s horizon")
+    ap.add_argument("--stabilizer", default="composite",
+                    choices=("composite", "decoupled", "velocity"))
+    ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    import jaxflex as jf
+
+    traces = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: traces.append(name) if name.endswith("trace_duration") else None)
+    if args.small:
+        deg = np.pi / 180
+        robot = jf.Robot.paper(n_links=1, n_modes=1)
+        maneuver = jf.Maneuver(np.array([0.5, -0.5, 60 * deg, 45 * deg]),
+                               np.array([0.0, 0.0, 90 * deg, 90 * deg]), tau=2.0)
+        horizons, changes = (5.0,), [(k, v * 0.4 if k in ("t_switch", "tau") else v)
+                                     for k, v in CHANGES]
+    else:
+        robot, maneuver, horizons, changes = None, None, None, list(CHANGES)
+    start = time.perf_counter()
+    ex = jf.explore(robot, maneuver, horizons=horizons, sync=True)
+    if args.stabilizer != "composite":
+        ex.controls["stabilizer"].value = args.stabilizer
+    first = time.perf_counter() - start
+    print(f"first run (compiles): {first:.1f} s; {ex.status.value}")
+    traces.clear()
+    rows = []
+    for name, value in changes:
+        wall, cpu = time.perf_counter(), time.process_time()
+        ex.controls[name].value = value
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        run = ex.result
+        rows.append(dict(control=name, value=value, wall=wall, cpu=cpu, simulate=run.seconds,
+                         message=run.message))
+        print(f"{name:>9} = {value:<5g} redraw {wall:.3f} s wall, {cpu:.3f} s CPU "
+              f"(simulate + analysis {run.seconds:.3f} s) {run.message}")
+    summary = {k: statistics.median(r[k] for r in rows) for k in ("wall", "cpu", "simulate")}
+    summary.update(robot=ex._robot0.label, stabilizer=args.stabilizer,
+                   horizon=ex.settings.horizon, n_save=ex._n_save, first_run=first,
+                   traces_during_changes=len(traces), load=os.getloadavg(), changes=rows)
+    print(f"median redraw: {summary['wall']:.3f} s wall, {summary['cpu']:.3f} s CPU; of it "
+          f"simulate + analysis {summary['simulate']:.3f} s; programs traced during the "
+          f"changes: {len(traces)}; load average {os.getloadavg()[0]:.1f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
