@@ -1,13 +1,13 @@
 """Plain NumPy/SciPy implementation of the jaxflex model and the paper's controllers.
 
-Written from ``MODEL.md`` alone, independently of the ``jaxflex`` package. It serves
+Written from ``docs/model.md`` alone, independently of the ``jaxflex`` package. It serves
 two purposes:
 
 * the speed baseline jaxflex is benchmarked against: a vectorized NumPy right-hand
   side integrated with ``scipy.integrate.solve_ivp``;
 * an independent second implementation that the jaxflex tests compare against.
 
-Model (MODEL.md §1–§4)
+Model (docs/model.md §1–§4)
 ----------------------
 Generalized coordinates ``z = (x0, y0, th_0, th_1 .. th_N, q_1(n_e), .., q_N(n_e))``,
 inputs ``u = (Fx, Fy, T1, T2 .. T_{N+1}, link actuators link by link)``, thrust in

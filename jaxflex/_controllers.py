@@ -1,4 +1,4 @@
-"""Controllers of MODEL.md §6 as pure JAX: inverse control, three stabilizers, the switch.
+"""Controllers of docs/model.md §6 as pure JAX: inverse control, three stabilizers, the switch.
 
 A controller is an immutable ``equinox.Module``. Every gain a user may tune is an
 array leaf (``lambda_e``, ``Q``, ``R``, ``Q_f``, ``R_f``, ``velocity_gain``,
@@ -221,7 +221,7 @@ class OpenLoop(AbstractController):
 
 
 def inverse_control(robot, maneuver, lambda_e, t, z, zd, xs, u_f, plant: Plant):
-    """Inverse (feedback-linearizing) controller, MODEL.md eq. 4–6: ``(u, zdd)``.
+    """Inverse (feedback-linearizing) controller, docs/model.md eq. 4–6: ``(u, zdd)``.
 
     ``u = (u_r, u_f)`` with ``u_r = D^-1 (v - a)``, ``a = C0 M^-1 (f0 + E2 u_f)``,
     ``D = C0 M^-1 E1`` and ``v = y_r'' - 3 lam e' - 3 lam² e - lam³ xs`` (triple pole
@@ -258,7 +258,7 @@ def paper_decoupled_weights(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     """Diagonals of the decoupled LQR's ``Q_f`` (2 N n_e) and ``R_f`` (s).
 
     The paper's ``Q_f = diag(1, 1, .8, .8, .3, .3, .2, .2)`` with ``x_f = (q, q')`` in
-    MODEL.md's order: the modal positions ``(q11, q12, q21, q22)`` weigh
+    docs/model.md's order: the modal positions ``(q11, q12, q21, q22)`` weigh
     ``(1, 1, .8, .8)`` and the modal velocities ``(.3, .3, .2, .2)``, i.e. 1 / 0.3 for
     the first link and 0.8 / 0.2 for the second. For other sizes the pattern is
     extended per link: the first link 1 / 0.3, every later link 0.8 / 0.2. ``R_f = I``.
@@ -423,7 +423,7 @@ def paper_controller(
     R_f=None,
     velocity_gain: float = 1.0,
 ) -> PaperController:
-    """The paper's controller for ``robot`` with the paper's gains (MODEL.md §6).
+    """The paper's controller for ``robot`` with the paper's gains (docs/model.md §6).
 
     Args:
         robot: the robot the gains are sized for.

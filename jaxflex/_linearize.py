@@ -1,11 +1,11 @@
-"""Linearization at the target and the decoupled flexible-mode reduction, MODEL.md §6.
+"""Linearization at the target and the decoupled flexible-mode reduction, docs/model.md §6.
 
 At the target ``x* = (y*, q = 0, zd = 0)`` the velocity products and the
 dependence of ``E`` on ``th_0`` multiply zeros, so
 
     A = [[0, I], [-M*^-1 K, -M*^-1 C]],   B = [[0], [M*^-1 E(th_0*)]],
 
-with ``C`` the (default zero) modal damping; MODEL.md's ``A`` is the ``C = 0`` case.
+with ``C`` the (default zero) modal damping; docs/model.md's ``A`` is the ``C = 0`` case.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ class Linearization(NamedTuple):
 
 
 class DecoupledModel(NamedTuple):
-    """Flexible-mode model with the rigid outputs held (``y'' = 0``), MODEL.md §6.2.
+    """Flexible-mode model with the rigid outputs held (``y'' = 0``), docs/model.md §6.2.
 
     ``Mh q'' + C1 q' + K1 q = Ef u_f``; ``x_f = (q, q')``, ``x_f' = A_f x_f + B_f u_f``.
     """
@@ -108,7 +108,7 @@ def linearize(robot: Robot, y_star) -> Linearization:
 
 
 def decoupled_model(robot: Robot, y_star) -> DecoupledModel:
-    """``(Mh, Ef, A_f, B_f)`` of MODEL.md §6.2 at the target outputs ``y_star``.
+    """``(Mh, Ef, A_f, B_f)`` of docs/model.md §6.2 at the target outputs ``y_star``.
 
     Raises:
         ValueError: ``y_star`` has the wrong shape, or the robot has no modes/actuators.

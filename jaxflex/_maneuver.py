@@ -1,9 +1,9 @@
-"""Maneuvers and the quintic S-curve reference, MODEL.md §6.
+"""Maneuvers and the quintic S-curve reference, docs/model.md §6.
 
 Each output goes from ``y0`` to ``y*`` along ``y_r = y0 + (y* - y0) S(t / tau)`` with
 ``S(s) = 10 s³ - 15 s⁴ + 6 s⁵`` on ``[0, 1]`` and ``S = 1`` afterwards: it starts and
 ends at rest with zero acceleration. (The paper's own S-curve formula is lost;
-this is MODEL.md's pinned choice.)
+this is docs/model.md's pinned choice.)
 """
 
 from __future__ import annotations

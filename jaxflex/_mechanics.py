@@ -1,4 +1,4 @@
-"""Mechanics of the floating platform with flexible links, MODEL.md §1–§4, closed form.
+"""Mechanics of the floating platform with flexible links, docs/model.md §1–§4, closed form.
 
 Kinematics. The velocity of the point at arc length ``xi`` of link i is linear in
 ``zd`` and in a small function basis of ``xi``:
@@ -421,7 +421,7 @@ _input_matrix_jit = eqx.filter_jit(_input_matrix)
 
 
 def input_matrix(robot: Robot, z) -> Float[Array, "n m"]:
-    """Control influence matrix ``E(z)`` of MODEL.md §4 (depends on ``th_0`` only), (n, m)."""
+    """Control influence matrix ``E(z)`` of docs/model.md §4 (depends on ``th_0`` only), (n, m)."""
     _entry(robot, z=z)
     return _input_matrix_jit(robot, jnp.asarray(z, float))
 

@@ -1,4 +1,4 @@
-"""Clamped–free (cantilever) assumed modes, MODEL.md §2.
+"""Clamped–free (cantilever) assumed modes, docs/model.md §2.
 
 The j-th mode of a link of length ``l`` is ``Phi_j(xi) = phi_j(xi / l)`` with the
 dimensionless shape

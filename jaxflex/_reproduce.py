@@ -1,6 +1,6 @@
 """Reproduce the paper's five experiments: figures, ``summary.json`` and ``summary.md``.
 
-The experiments (MODEL.md §6–§7) on the paper robot and the paper maneuver:
+The experiments (docs/model.md §6–§7) on the paper robot and the paper maneuver:
 
 - ``none``: the inverse controller alone;
 - ``composite``: inverse control, then the composite LQR from ``t_s = 5`` s;

@@ -1,4 +1,4 @@
-"""Robot parameters: an immutable pytree (``equinox.Module``), MODEL.md §1, §4, §5.
+"""Robot parameters: an immutable pytree (``equinox.Module``), docs/model.md §1, §4, §5.
 
 Every float that anyone may tune, perturb or differentiate (masses, inertia,
 lengths, stiffness, stations, damping) is an array leaf; only what fixes shapes
@@ -22,7 +22,7 @@ _KINDS = ("point", "patch")
 
 
 class Actuator(eqx.Module):
-    """One link actuator (MODEL.md §4).
+    """One link actuator (docs/model.md §4).
 
     Attributes:
         link: index of the link it acts on, 0-based (0 = the link at the shoulder).
@@ -64,7 +64,7 @@ def _f64(x) -> Array:
 
 
 class Robot(eqx.Module):
-    """A free-flying platform carrying a chain of flexible links (MODEL.md §1–§5).
+    """A free-flying platform carrying a chain of flexible links (docs/model.md §1–§5).
 
     Build one with :meth:`Robot.make` (any number of links and modes) or the presets
     :meth:`Robot.paper` / :meth:`Robot.paper_printed`. Change a field with
@@ -247,7 +247,7 @@ class Robot(eqx.Module):
 
     @classmethod
     def paper(cls, n_links: int = 2, n_modes: int = 2, **overrides) -> Robot:
-        """The paper's robot with the CALIBRATED stiffness EI = 60 N m² (MODEL.md §5).
+        """The paper's robot with the CALIBRATED stiffness EI = 60 N m² (docs/model.md §5).
 
         ``m0 = 10`` kg, platform half-sides 0.5 m, shoulder ``(0.5, 0)``, links
         ``l = 1`` m and ``m = 1`` kg, payload 0.2 kg, two point torquers per link
@@ -261,7 +261,7 @@ class Robot(eqx.Module):
 
     @classmethod
     def paper_printed(cls, n_links: int = 2, n_modes: int = 2, **overrides) -> Robot:
-        """The paper's robot with the stiffness AS PRINTED, EI = 120 N m² (MODEL.md §5)."""
+        """The paper's robot with the stiffness AS PRINTED, EI = 120 N m² (docs/model.md §5)."""
         kwargs = dict(EI=120.0, label="paper (printed EI = 120 N m^2)")
         kwargs.update(overrides)
         return cls.make(n_links, n_modes, **kwargs)

@@ -1,9 +1,9 @@
-"""Independent reference formulations of the free-flying flexible robot (MODEL.md §1-§4).
+"""Independent reference formulations of the free-flying flexible robot (docs/model.md §1-§4).
 
 Nothing here imports jaxflex internals. Two formulations:
 
 1. ``quadrature Lagrangian`` (any ``n_e``): the position of every material point is written
-   directly from MODEL.md §1; the kinetic energy is the Gauss-Legendre quadrature of
+   directly from docs/model.md §1; the kinetic energy is the Gauss-Legendre quadrature of
    ``1/2 rho |dr/dt|^2`` with the velocities from ``jax.jvp``; ``M`` is the Hessian of ``T``
    in the velocities, ``h = (d(M z')/dz) z' - dT/dz`` by automatic differentiation, the
    potential is the quadrature of ``1/2 EI w''^2`` and ``E`` comes from the virtual work of
@@ -97,7 +97,7 @@ def make_params(
     actuators="default",
     damping_ratio=0.0,
 ):
-    """Any robot; MODEL.md §5's numbers by default (see :func:`paper_params`).
+    """Any robot; docs/model.md §5's numbers by default (see :func:`paper_params`).
 
     ``platform_inertia=None`` -> the uniform square platform of half-side 0.5 m,
     m0 (a² + b²) / 3."""
@@ -123,7 +123,7 @@ def make_params(
 
 
 def paper_params(n_links=2, n_modes=2, EI=60.0, **overrides):
-    """The paper's robot, number by number from MODEL.md §5 (not from jaxflex).
+    """The paper's robot, number by number from docs/model.md §5 (not from jaxflex).
 
     Platform ``m0 = 10`` kg, a uniform rectangle of half-sides ``a = b = 0.5`` m, so
     ``J0 = m0 (a² + b²) / 3 = 5/3`` kg m², shoulder at ``d = (a, 0)``; links ``l = 1``
@@ -218,7 +218,7 @@ def _mode_constants(lam):
 
 
 def mode_shape(j, xi, length, order=0):
-    """Phi_j^(order)(xi; l) of MODEL.md §2 (j 0-based, order 0..3), int Phi^2 = l.
+    """Phi_j^(order)(xi; l) of docs/model.md §2 (j 0-based, order 0..3), int Phi^2 = l.
 
     Cancellation-free: with x = lam xi / l,
     Phi = A e^(x - lam) + B e^-x - cos x + sig sin x, A = (1 - sig) e^lam / 2, B = (1 + sig) / 2,
@@ -427,7 +427,7 @@ def stiffness_matrix(p):
 
 @functools.partial(jax.jit, static_argnums=0)
 def input_matrix(p, z):
-    """E(z) from the virtual work of each input (MODEL.md §4)."""
+    """E(z) from the virtual work of each input (docs/model.md §4)."""
     N = p.n_links
     cols = []
     th0 = z[2]

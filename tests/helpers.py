@@ -40,7 +40,7 @@ TRACK_TOL = 1e-6  # m, rad
 
 def scipy_baseline():
     """``benchmarks/scipy_baseline.py``, the NumPy/SciPy implementation written from
-    MODEL.md alone (its own tests: tests/test_scipy_baseline_selfcheck.py)."""
+    docs/model.md alone (its own tests: tests/test_scipy_baseline_selfcheck.py)."""
     bench = str(ROOT / "benchmarks")
     if bench not in sys.path:
         sys.path.insert(0, bench)

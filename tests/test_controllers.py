@@ -1,4 +1,4 @@
-"""Tests of the paper's controllers (MODEL.md §6) in closed loop on the paper robot.
+"""Tests of the paper's controllers (docs/model.md §6) in closed loop on the paper robot.
 
 Claims checked, each against something independent of the controller code:
 
@@ -12,7 +12,7 @@ Claims checked, each against something independent of the controller code:
 - the composite LQR's closed loop is stable (eigenvalues, and SciPy's CARE), and the
   composite LQR alone from t = 0 converges;
 - the velocity feedback's Lyapunov function ``W = q'^T M22 q' + q^T K1 q`` never
-  increases after the switch, where MODEL.md's argument applies (``E21 = 0``);
+  increases after the switch, where docs/model.md's argument applies (``E21 = 0``);
 - the LQR gains agree with ``scipy.linalg.solve_continuous_are``;
 - malformed gains or sizes raise ``ValueError`` before any integration.
 
@@ -263,7 +263,7 @@ def test_velocity_feedback_lyapunov_function_never_increases_with_E21_zero():
 
 
 def test_velocity_feedback_energy_balance_on_the_paper_robot(runs, robot):
-    """With ``E21 != 0`` (two links) MODEL.md's argument does not apply as such.
+    """With ``E21 != 0`` (two links) docs/model.md's argument does not apply as such.
 
     What holds exactly after the switch: ``dW/dt = 2 q'^T (E21 u_r + E22 u_f)``, the
     input power, with ``2 q'^T E22 u_f = -2 lam |E22^T q'|^2 <= 0`` but a joint-torque

@@ -1,4 +1,4 @@
-"""The linear models of MODEL.md §6 against independent constructions.
+"""The linear models of docs/model.md §6 against independent constructions.
 
 - ``linearize``'s ``(A, B)`` against the Jacobian (``jax.jacfwd``) of the nonlinear
   ``forward_dynamics`` at the target, and against ``A = [[0, I], [-M⁻¹K, -M⁻¹C]]``,
@@ -57,7 +57,7 @@ def _assert_blocks_close(got, want, n, rtol):
 
 @pytest.fixture(scope="module", params=["undamped", "damped"])
 def case(request):
-    """``(robot, reference params, y*, z*)``; the reference built from MODEL.md §5."""
+    """``(robot, reference params, y*, z*)``; the reference built from docs/model.md §5."""
     zeta = DAMPING if request.param == "damped" else (0.0, 0.0)
     robot = jf.Robot.paper(damping_ratio=list(zeta))
     params = R.paper_params(damping_ratio=zeta)
@@ -109,7 +109,7 @@ def test_linearize_against_the_reference_model(case, reference_terms):
 
 
 def test_decoupled_model_from_its_definition(case, reference_terms):
-    """MODEL.md §6.2: ``Mh = M22 - E21 E11⁻¹ M12``, ``Ef = E22 - E21 E11⁻¹ E12``,
+    """docs/model.md §6.2: ``Mh = M22 - E21 E11⁻¹ M12``, ``Ef = E22 - E21 E11⁻¹ E12``,
     ``A_f = [[0, I], [-Mh⁻¹K1, -Mh⁻¹C1]]``, ``B_f = [[0], [Mh⁻¹Ef]]``."""
     robot, _, y_star, _ = case
     M, E, K, C = reference_terms

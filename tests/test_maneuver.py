@@ -1,4 +1,4 @@
-"""The reference trajectory (MODEL.md §6) against the closed-form quintic S-curve.
+"""The reference trajectory (docs/model.md §6) against the closed-form quintic S-curve.
 
 ``S(s) = 10 s³ - 15 s⁴ + 6 s⁵`` on ``[0, 1]``, 0 before and 1 after, and
 ``y_r(t) = y0 + (y* - y0) S(t / tau)``. The closed form here is NumPy's polynomial

@@ -1,8 +1,8 @@
-"""Model tests (MODEL.md §1-§4): jaxflex's mechanics against independent references.
+"""Model tests (docs/model.md §1-§4): jaxflex's mechanics against independent references.
 
 The references live in ``tests/_reference.py`` and share no code with jaxflex:
 
-- a quadrature Lagrangian (positions written from MODEL.md §1, kinetic energy by
+- a quadrature Lagrangian (positions written from docs/model.md §1, kinetic energy by
   Gauss-Legendre quadrature, ``M`` and ``h`` by automatic differentiation, ``V`` by
   quadrature of ``EI w''^2``, ``E`` from the virtual work of each actuator);
 - a rigid-body Newton-Euler model with pin reactions (``n_e = 0``), in NumPy / SciPy.
@@ -166,7 +166,7 @@ def test_bad_mode_arguments_raise(call, match):
 @pytest.mark.parametrize("preset, n_modes, EI", [("paper", 2, 60.0), ("paper", 0, 60.0),
                                                  ("paper_printed", 2, 120.0)])
 def test_paper_presets_hold_the_papers_numbers(preset, n_modes, EI):
-    """``Robot.paper()`` against MODEL.md §5 written out in the reference (J0 = 5/3 kg m²,
+    """``Robot.paper()`` against docs/model.md §5 written out in the reference (J0 = 5/3 kg m²,
     shoulder (0.5, 0), payload 0.2 kg, ...), with the calibrated EI = 60 N m² (the
     printed 120 in ``paper_printed``)."""
     robot = getattr(jf.Robot, preset)(2, n_modes)

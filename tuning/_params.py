@@ -158,7 +158,7 @@ class TunableParams(eqx.Module):
     @classmethod
     def paper(cls, robot: jf.Robot, stabilizer: str = "composite", t_switch: float = 5.0,
               t_bounds: tuple[float, float] = (1.0, 19.0)) -> TunableParams:
-        """The paper's gains (MODEL.md §6) for ``robot`` and ``stabilizer``."""
+        """The paper's gains (docs/model.md §6) for ``robot`` and ``stabilizer``."""
         check_stabilizer(stabilizer)
         return cls.from_controller(jf.paper_controller(robot, stabilizer, t_switch), t_bounds)
 
