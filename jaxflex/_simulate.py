@@ -173,6 +173,18 @@ DEFAULT_MAX_STEPS = 100_000
 _DT0_ADAPTIVE = 1e-4
 
 
+def _state_norm(error) -> Array:
+    """The step controller's error norm: RMS over the state (z, zd, the integral of the
+    tracking error) with the running cost's error counted as 0.
+
+    The cost is integrated alongside, but it does not choose the steps: a run's step
+    sequence is then the same whatever the cost's weights, so a loss is exactly linear
+    in its weights (the tuner normalizes by them). Without a running cost the cost's
+    error is 0 anyway, and the norm is diffrax's ``rms_norm`` of the whole state."""
+    z, zd, xs, cost = error
+    return diffrax.rms_norm((z, zd, xs, jnp.zeros_like(cost)))
+
+
 def _simulate(
     robot: Robot,
     maneuver: Maneuver,
@@ -211,7 +223,7 @@ def _simulate(
     if dt is None:
         # The reference's jerk jumps at t = tau: land a step exactly there.
         step_control = diffrax.PIDController(
-            rtol=rtol, atol=atol, jump_ts=jnp.atleast_1d(maneuver.tau)
+            rtol=rtol, atol=atol, jump_ts=jnp.atleast_1d(maneuver.tau), norm=_state_norm
         )
         dt0 = _DT0_ADAPTIVE
     else:

@@ -496,17 +496,12 @@ class Tuner:
                              "its peaks cannot set the limits")
         unit = LossWeights(u_limit=u_limit, t_from=t_from).replace(
             tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
+        # The cost does not choose the solver's steps (jaxflex.simulate), so the terms
+        # are exactly linear in the weights: normalized, the untuned terms are 1 to
+        # round-off.
         terms = self._terms(unit, batch)
         weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
                                      limit_weight=limit_weight)
-        # The cost is a state of the ODE, so its weights enter the solver's error norm
-        # and the steps: the normalized terms come out at 1 +- a few 1e-12. A second
-        # pass rescales each weight by its term's ratio, after which the steps no longer
-        # move at that level and the untuned terms are 1 to round-off.
-        ratios = self._terms(weights, batch)
-        weights = weights.replace(**{
-            k: float(getattr(weights, k)) / ratios[k] if float(getattr(weights, k)) > 0 else 0.0
-            for k in ("tracking", "elastic", "effort", "terminal")})
         self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
         return weights
 
