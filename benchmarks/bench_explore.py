@@ -9,8 +9,9 @@ changes (0 expected).
 
 Example::
 
-    python benchmarks/bench_explore.py             # the paper robot, 20 s horizon
-    python benchmarks/bench_explore.py --small     # 1 link, 1 mode, 5 s horizon
+    python benchmarks/bench_explore.py                 # the paper robot, 20 s horizon
+    python benchmarks/bench_explore.py --horizon 10    # the paper robot, 10 s horizon
+    python benchmarks/bench_explore.py --small         # 1 link, 1 mode, 5 s horizon
 """
 
 from __future__ import annotations
@@ -24,9 +25,12 @@ import time
 import numpy as np
 
 #: The changes timed, in order (control name, value); each is a change of value.
-CHANGES = (("t_switch", 6.0), ("lambda_e", 1.5), ("log_q", 1.0), ("log_r", -1.0),
-           ("mass", 1.2), ("EI", 0.8), ("payload", 2.0), ("tau", 4.0), ("t_switch", 5.0),
-           ("lambda_e", 1.0))
+#: One control off its start at a time, by moderate amounts: a much stiffer design
+#: (large Q, small R) takes many more solver steps, and is slower to simulate.
+CHANGES = (("t_switch", 6.0), ("t_switch", 5.0), ("lambda_e", 1.5), ("lambda_e", 1.0),
+           ("log_q", 0.5), ("log_q", 0.0), ("log_r", 0.5), ("log_r", 0.0), ("mass", 1.2),
+           ("mass", 1.0), ("EI", 0.8), ("EI", 1.0), ("payload", 2.0), ("payload", 1.0),
+           ("tau", 4.0), ("tau", 5.0))
 
 
 def main(argv=None) -> int:
@@ -35,7 +39,12 @@ def main(argv=None) -> int:
                     help="a 1-link, 1-mode robot on a 2 s maneuver, 5 s horizon")
     ap.add_argument("--stabilizer", default="composite",
                     choices=("composite", "decoupled", "velocity"))
+    ap.add_argument("--horizon", type=float, default=None,
+                    help="the horizon, s: 10, 20 (default) or 30 for the paper robot")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    ap.add_argument("--picture", default=None, metavar="PNG",
+                    help="after the changes, write Explorer.picture() there (the controls as "
+                    "set, drawn by matplotlib, above the explorer's figure)")
     args = ap.parse_args(argv)
 
     import jax
@@ -56,8 +65,10 @@ def main(argv=None) -> int:
         robot, maneuver, horizons, changes = None, None, None, list(CHANGES)
     start = time.perf_counter()
     ex = jf.explore(robot, maneuver, horizons=horizons, sync=True)
-    if args.stabilizer != "composite":
+    with ex.hold():
         ex.controls["stabilizer"].value = args.stabilizer
+        if args.horizon is not None:
+            ex.controls["horizon"].value = args.horizon
     first = time.perf_counter() - start
     print(f"first run (compiles): {first:.1f} s; {ex.status.value}")
     traces.clear()
@@ -78,6 +89,9 @@ def main(argv=None) -> int:
     print(f"median redraw: {summary['wall']:.3f} s wall, {summary['cpu']:.3f} s CPU; of it "
           f"simulate + analysis {summary['simulate']:.3f} s; programs traced during the "
           f"changes: {len(traces)}; load average {os.getloadavg()[0]:.1f}")
+    if args.picture:
+        ex.picture(args.picture)
+        print(f"wrote {args.picture}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f, indent=2)

@@ -738,6 +738,99 @@ class Explorer(widgets.VBox):
     def _repr_png_(self):  # a static rendering where widgets do not display
         return self.png() or None
 
+    def picture(self, path=None, *, dpi: float = 100):
+        """A static picture of the interface: its controls as set now, drawn by
+        matplotlib (not a screenshot of a browser), above the figure as drawn.
+
+        Args:
+            path: if given, write the picture there (PNG).
+            dpi: resolution of the controls' drawing, dots per inch.
+
+        Returns:
+            The :class:`matplotlib.figure.Figure`.
+        """
+        import matplotlib.image as mpimg
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.patches import FancyBboxPatch, Rectangle
+
+        image = mpimg.imread(io.BytesIO(self.png()), format="png")
+        h_img, w_img = image.shape[:2]
+        width = w_img / self._dpi
+        top = 2.3  # inches of controls above the figure
+        fig = Figure(figsize=(width, top + h_img / self._dpi), dpi=dpi)
+        FigureCanvasAgg(fig)
+        frac = top / (top + h_img / self._dpi)
+        ax = fig.add_axes((0, 1 - frac, 1, frac))
+        ax.set_xlim(0, width)
+        ax.set_ylim(0, top)
+        ax.set_axis_off()
+        c, s = self.controls, self.settings
+        ax.text(0.1, top - 0.2, "jaxflex.explore(): the controls as set (drawn, not a browser "
+                "screenshot) and the explorer's figure", fontsize=9, color="0.35", va="center")
+        x = 0.1
+        ax.text(x, top - 0.5, "stabilizer", fontsize=9, va="center")
+        for name in EXPLORER_STABILIZERS:
+            on = name == s.stabilizer
+            ax.add_patch(FancyBboxPatch((x + 0.8, top - 0.62), 0.95, 0.24,
+                                        boxstyle="round,pad=0.02",
+                                        fc="#2196f3" if on else "#eeeeee", ec="0.6"))
+            ax.text(x + 1.275, top - 0.5, name, ha="center", va="center", fontsize=8,
+                    color="white" if on else "black")
+            x += 1.0
+        for k, label in enumerate(("gains file: " + self.gains_path.value, "export",
+                                   "animate")):
+            x0 = 4.6 + (0 if k == 0 else 2.9 + 0.9 * (k - 1))
+            w = 2.8 if k == 0 else 0.8
+            ax.add_patch(FancyBboxPatch((x0, top - 0.62), w, 0.24, boxstyle="round,pad=0.02",
+                                        fc="white" if k == 0 else "#eeeeee", ec="0.6"))
+            ax.text(x0 + (0.05 if k == 0 else w / 2), top - 0.5, label, fontsize=8,
+                    ha="left" if k == 0 else "center", va="center")
+        columns = (("t_switch", "lambda_e", "velocity_gain", "log_q", "log_r"),
+                   ("mass", "EI", "payload", "tau", "horizon"))
+        for col, names in enumerate(columns):
+            for row, name in enumerate(names):
+                w = c[name]
+                y = top - 0.95 - 0.27 * row
+                x0 = 0.1 + 5.0 * col
+                faded = "0.6" if w.disabled else "black"
+                ax.text(x0, y, w.description, fontsize=8, va="center", color=faded)
+                track = (x0 + 1.3, x0 + 3.9)
+                if name == "horizon":
+                    values = [v for _, v in w.options]
+                    frac_v = values.index(w.value) / max(len(values) - 1, 1)
+                    readout = w.options[values.index(w.value)][0]
+                else:
+                    frac_v = (w.value - w.min) / (w.max - w.min)
+                    readout = f"{w.value:.2f}"
+                ax.add_patch(Rectangle((track[0], y - 0.025), track[1] - track[0], 0.05,
+                                       fc="0.85", ec="none"))
+                ax.plot([track[0] + frac_v * (track[1] - track[0])], [y], "o",
+                        color="0.7" if w.disabled else "#2196f3", ms=7)
+                ax.text(track[1] + 0.15, y, readout, fontsize=8, va="center", color=faded)
+        status = html.unescape(self.status.value.replace("<i>", "").replace("</i>", ""))
+        message = self.result.message if self.result is not None else ""
+        ax.text(10.3, top - 0.95, "status: " + status, fontsize=8, va="center", style="italic")
+        if message:
+            ax.text(10.3, top - 1.25, message, fontsize=8, va="center", color="#a00",
+                    wrap=True)
+        run = self.result
+        if run is not None and run.ok:
+            lines = [f"settling time: {_fmt_time(run.metrics.settling_time)}",
+                     "peak tip deflection: " + ", ".join(
+                         f"{1e3 * v:.3g}" for v in np.asarray(run.metrics.peak_tip_deflection))
+                     + " mm",
+                     f"slowest pole: {run.eigenvalues.real.max():.3g} 1/s"]
+            for k, line in enumerate(lines):
+                ax.text(10.3, top - 1.25 - 0.27 * (k + bool(message)), line, fontsize=8,
+                        va="center")
+        low = fig.add_axes((0, 0, 1, 1 - frac))
+        low.imshow(image)
+        low.set_axis_off()
+        if path is not None:
+            fig.savefig(path)
+        return fig
+
 
 def explore(robot: Robot | None = None, maneuver: Maneuver | None = None, *,
             base: PaperController | None = None, horizons=None, n_save: int = 201,

@@ -43,7 +43,7 @@ def _kernel_name() -> str:
     return "python3"
 
 
-EXPECTED = ["01_reproduce_paper", "02_model", "03_monte_carlo", "04_tuning"]
+EXPECTED = ["01_reproduce_paper", "02_model", "03_monte_carlo", "04_tuning", "05_explore"]
 
 
 @pytest.mark.parametrize("name", EXPECTED)
