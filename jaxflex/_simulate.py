@@ -22,6 +22,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from ._checks import check_finite, is_concrete
 from ._controllers import AbstractController, OpenLoop, Prepared, closed_loop, solve_plant
@@ -180,9 +181,10 @@ def _state_norm(error) -> Array:
     The cost is integrated alongside, but it does not choose the steps: a run's step
     sequence is then the same whatever the cost's weights, so a loss is exactly linear
     in its weights (the tuner normalizes by them). Without a running cost the cost's
-    error is 0 anyway, and the norm is diffrax's ``rms_norm`` of the whole state."""
+    error is 0 anyway, and the norm is diffrax's default (optimistix's ``rms_norm``) of
+    the whole state."""
     z, zd, xs, cost = error
-    return diffrax.rms_norm((z, zd, xs, jnp.zeros_like(cost)))
+    return optx.rms_norm((z, zd, xs, jnp.zeros_like(cost)))
 
 
 def _simulate(
