@@ -102,7 +102,6 @@ TUNE_REFUSED = [
 ]
 
 
-@pytest.mark.xfail(reason="tune flags pending", strict=False)
 @pytest.mark.parametrize("argv, named", TUNE_REFUSED, ids=[a[1] for a, _ in TUNE_REFUSED])
 def test_tune_refuses_a_bad_value_at_once_naming_the_flag(argv, named, capsys):
     t0 = time.perf_counter()
