@@ -21,7 +21,7 @@ Why not ``jax.scipy.linalg.cho_solve`` / ``jnp.linalg.solve``:
   Elementwise code has no such call: under ``vmap`` the batch is just the vectorized
   axis of each operation, on any backend.
 * The sizes are static and tiny, so the elimination unrolls at trace time into a few
-  hundred fused elementwise operations (benchmarks/RESULTS.md measures the cost
+  hundred fused elementwise operations (benchmarks/README.md measures the cost
   against LAPACK).
 
 Every function is differentiable like any ``jnp`` code; :func:`spd_solve` and
@@ -189,7 +189,7 @@ def gauss_solve(A, b):
 # root and division into the reverse pass. The derivative of a solve is a solve with
 # the same factors, ``dx = A^-1 (db - dA x)``, so these two define it that way
 # (``jax.custom_jvp``: forward and reverse mode; the tangent is linear in
-# ``(dA, db)``, which JAX transposes for ``grad``). benchmarks/RESULTS.md measures
+# ``(dA, db)``, which JAX transposes for ``grad``). benchmarks/README.md measures
 # what it saves.
 
 

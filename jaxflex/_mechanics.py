@@ -156,7 +156,7 @@ def _mass_and_bias(robot: Robot, z, zd=None):
     the links' Gram matrices, and all links and both outputs go through ONE
     contraction ``sum_{l,a,b,k} W_lab G_laki [G_lbkj | c_lbk]`` (two dots), where the
     per-link, per-body products of the first version took 20 kernels: 1.7x faster
-    for one state, 1.8x under ``vmap`` (benchmarks/RESULTS.md). A broadcast-and-sum
+    for one state, 1.8x under ``vmap`` (benchmarks/README.md). A broadcast-and-sum
     form of the same contraction is faster still for one state but 1.9x slower
     under ``vmap``, and batches are what the library is for.
     """

@@ -1,6 +1,6 @@
 """XLA:CPU settings of jaxflex's programs. No JAX import: ``__init__`` runs this first.
 
-Two settings, both measured on the paper robot (benchmarks/RESULTS.md, sessions 3
+Two settings, both measured on the paper robot (benchmarks/README.md, sessions 3
 and 5), both switched off with ``JAXFLEX_XLA_FLAGS=0``, and neither applied where the
 user's own ``XLA_FLAGS`` names the flag:
 

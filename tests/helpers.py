@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # ------------------------------------------------------------------ named tolerances
 # jaxflex (Tsit5, simulate's default rtol 1e-7, atol 1e-9) against the SciPy baseline
-# (RK45 at SCIPY_RTOL / SCIPY_ATOL) at common save times. benchmarks/RESULTS.md §6
+# (RK45 at SCIPY_RTOL / SCIPY_ATOL) at common save times. benchmarks/README.md (solver accuracy)
 # measures the two solutions within 1.1e-8 m (tips) and 4.8e-8 (outputs) of a tight
 # reference over the 20 s maneuver; 1e-6 leaves a 20-100x margin and still catches a
 # 1e-4 relative model error (the tips are ~3e-2 m, the outputs ~10 m).
@@ -26,7 +26,7 @@ SCIPY_OUTPUT_ATOL = 1e-6  # m for x0, y0; rad for the angles
 # largest input 27 N of inverse control alone, 9e-6 of it). Relative to the largest
 # input of the run.
 SCIPY_INPUT_RTOL = 1e-4
-SCIPY_RTOL, SCIPY_ATOL = 1e-6, 1e-9  # the baseline's benchmark tolerances (RESULTS.md §6)
+SCIPY_RTOL, SCIPY_ATOL = 1e-6, 1e-9  # the baseline's benchmark tolerances (benchmarks/README.md)
 
 # jaxflex against the quadrature Lagrangian of tests/_reference.py (max-norm relative):
 # both are closed forms or exact quadratures, measured at 1e-13 to 1e-12.

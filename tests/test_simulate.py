@@ -17,8 +17,8 @@ N_SAVE = 11
 EXACT_TRACKING = 1e-9  # m, rad: inverse control from zero initial error
 
 
-# The fixed step: 1 ms is accurate (benchmarks/RESULTS.md §6: 4.9e-10 m in the tips over
-# the 20 s maneuver); a step that lands on the switch at 1 s and on T_FINAL.
+# The fixed step: 1 ms is accurate (benchmarks/README.md, solver accuracy: 4.9e-10 m in
+# the tips over the 20 s maneuver); a step that lands on the switch at 1 s and on T_FINAL.
 DT = 1e-3
 # Fixed step against adaptive (rtol 1e-7, atol 1e-9) over 2 s: the adaptive run's own
 # error, measured 1.4e-9 in z and 1.7e-7 in zd against a tight solution (rtol 1e-11),
