@@ -95,6 +95,7 @@ def test_montecarlo_run(tmp_path):
                        if (out / name).exists()])
     assert (out / "histograms.png").exists() and (out / "tip_envelope.png").exists()
     with np.load(out / "results.npz") as npz:
+        np.testing.assert_allclose(npz["ts"], np.linspace(0.0, 1.0, 11), rtol=0, atol=1e-12)
         status = npz["status"]
         assert status.shape == (4,)
         ok = status == 0
