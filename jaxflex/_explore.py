@@ -226,11 +226,11 @@ class Explorer(widgets.VBox):
         self._figure = None
         self.result: Run | None = None
         self.runs = 0
-        self._build_widgets(base)
+        self._build_widgets(base, gains_path)
         self._request()
 
     # ------------------------------------------------------------------ widgets
-    def _build_widgets(self, base: PaperController) -> None:
+    def _build_widgets(self, base: PaperController, gains_path: str) -> None:
         H = max(self._horizons)
         tau = float(self._maneuver0.tau)
         slider = dict(continuous_update=False, style={"description_width": "110px"},
@@ -272,7 +272,7 @@ class Explorer(widgets.VBox):
         self.summary = widgets.HTML()
         self.key = widgets.HTML()
         self.animation = widgets.Output()
-        self.gains_path = widgets.Text(value="explored_gains.json", description="gains file",
+        self.gains_path = widgets.Text(value=str(gains_path), description="gains file",
                                        layout=widgets.Layout(width="330px"))
         self.export_button = widgets.Button(description="export", icon="save",
                                             tooltip="write the current gains (tuned.json format)")
@@ -478,15 +478,17 @@ class Explorer(widgets.VBox):
         start = time.perf_counter()
         try:
             self._draw(run)
+            summary = self._summary_html(run)
         except Exception as err:  # noqa: BLE001
             run.message = run.message or f"drawing failed: {type(err).__name__}: {err}"
+            summary = ""
         drawn = time.perf_counter() - start
         self.runs += 1
         self.result = run
         self.message.value = "" if not run.message else (
             '<div style="color:#a00;border:1px solid #a00;padding:4px 8px;border-radius:4px">'
             f"{html.escape(run.message)}</div>")
-        self.summary.value = self._summary_html(run)
+        self.summary.value = summary
         if math.isfinite(run.seconds):
             self._say(f"simulated in {run.seconds:.2f} s, drawn in {drawn:.2f} s")
         else:
@@ -550,7 +552,11 @@ class Explorer(widgets.VBox):
              label="inverse control -λ_e (triple)")
         e.axvline(0.0, color="k", lw=0.6)
         e.axhline(0.0, color="k", lw=0.3)
-        e.set_title("closed-loop eigenvalues at the target [1/s]: Re, Im", y=1.0,
+        # Symmetric log axes: the slow rigid and first-mode poles (~0.1 1/s) and the
+        # fast actuator-driven ones (~100 1/s) side by side.
+        e.set_xscale("symlog", linthresh=0.1)
+        e.set_yscale("symlog", linthresh=0.1)
+        e.set_title("closed-loop eigenvalues at the target [1/s]: Re, Im (symlog)", y=1.0,
                     fontsize="medium")
         e.grid(True, lw=0.3)
         self._figure, self._axes, self._lines = fig, ax, lines
@@ -635,7 +641,10 @@ class Explorer(widgets.VBox):
         if traj is not None:
             finite = np.asarray(traj.ts)[np.all(np.isfinite(np.asarray(traj.z)), axis=1)]
             if finite.size:
-                times = np.linspace(finite[0], finite[-1], 5)
+                # Four snapshots over the motion (to the end of the reference or the
+                # switch, whichever is later) and one at the end of the run.
+                span = min(finite[-1], max(s.tau, s.t_switch))
+                times = np.append(np.linspace(finite[0], span, 4), finite[-1])
                 plot_snapshots(run.robot, traj, times, ax=snap)
                 # The times go in the title: a legend placed "best" among the snapshots'
                 # lines costs more to draw than the rest of the axes.
@@ -649,7 +658,7 @@ class Explorer(widgets.VBox):
     def _summary_html(self, run: Run) -> str:
         if run.trajectory is None:
             return ""
-        traj, robot, m = run.trajectory, run.robot, run.metrics
+        traj, m = run.trajectory, run.metrics
         ts = np.asarray(traj.ts)
         w = np.abs(np.asarray(traj.tip_deflection))
         tips = ", ".join(f"link {i + 1}: {_fmt_time(_settle_after(ts, w[:, i] <= SETTLE_TIP))}"
@@ -734,9 +743,6 @@ class Explorer(widgets.VBox):
     def png(self) -> bytes:
         """The figure as drawn now (PNG bytes)."""
         return bytes(self.image.value)
-
-    def _repr_png_(self):  # a static rendering where widgets do not display
-        return self.png() or None
 
     def picture(self, path=None, *, dpi: float = 100):
         """A static picture of the interface: its controls as set now, drawn by

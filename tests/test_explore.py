@@ -21,10 +21,10 @@ import threading
 import numpy as np
 import pytest
 
+import jaxflex as jf  # before equinox: it picks equinox's error mode (see its docstring)
+
 pytest.importorskip("ipywidgets")
 pytest.importorskip("matplotlib")
-
-import jaxflex as jf  # noqa: E402  (first: it picks equinox's error mode, see its docstring)
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
