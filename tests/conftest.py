@@ -21,9 +21,9 @@ _SHARED_GROUP = {"test_tuning": "test_gradients", "test_notebooks": "test_reprod
 # workers busy to the end; in alphabetical order the heavy notebooks/reproduce group
 # came last and ran alone: 1305 s, one core busy). Seconds per group, measured with
 # --durations in a fresh-cache run; the others follow in file order.
-_GROUP_COST = {"test_reproduce": 330, "test_gradients": 180, "test_montecarlo": 150,
-               "test_controllers": 140, "test_simulate": 120, "test_cli_end_to_end": 150,
-               "test_mechanics": 40}
+_GROUP_COST = {"test_montecarlo": 400, "test_reproduce": 330, "test_cli_tune": 300,
+               "test_gradients": 250, "test_controllers": 140, "test_simulate": 120,
+               "test_cli_end_to_end": 150, "test_explore": 100, "test_mechanics": 40}
 
 
 def pytest_collection_modifyitems(config, items):
