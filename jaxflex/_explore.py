@@ -8,7 +8,7 @@ the masses, the stiffness EI and the payload), the reference duration ``tau`` an
 horizon. Every change re-simulates with :func:`jaxflex.simulate` and redraws one
 figure: the outputs against the reference, the tip deflections, the inputs, snapshots
 of the deformed robot and the closed-loop eigenvalues at the target, with the
-settling times beside it.
+settling times below it.
 
 Compiled programs. Every gain, parameter and ``tau`` is an array leaf of the
 controller, robot or maneuver handed to ``jaxflex.simulate``, whose jitted program
@@ -16,10 +16,9 @@ traces them, so a change of value reuses the compiled program. What fixes a prog
 is the stabilizer (static in :class:`PaperController`), the robot's shape and the
 horizon (``t_final`` is static in ``jaxflex.simulate``): the horizon is therefore one
 of a few fixed values, and the first run of each stabilizer at each horizon compiles
-(tens of seconds on a small CPU; JAX's persistent cache keeps it for the next
-session). The analysis (gains, eigenvalues, metrics) is one more small jitted program
-per stabilizer and horizon. All arithmetic on the settings is NumPy on the host, so
-no change of value traces anything.
+(JAX's persistent cache keeps the program for the next session). The analysis (gains,
+eigenvalues, metrics) is one more small jitted program per stabilizer and horizon.
+All arithmetic on the settings is NumPy on the host, so no change of value traces anything.
 
 Latest wins. A change stores its settings in a single pending slot and, unless a
 simulation is running, starts one (in a worker thread, or in the caller's thread
@@ -868,8 +867,8 @@ def explore(robot: Robot | None = None, maneuver: Maneuver | None = None, *,
         n_save: save points per run.
         rtol, atol: tolerances of every simulation.
         max_steps: step limit per phase of every simulation: a design too stiff for it
-            (high gains) shows the solver's message at once instead of stalling the
-            interface. The paper maneuver takes about 4000 steps over 20 s.
+            (high gains) shows the solver's message instead of stalling the interface;
+            the paper's designs need far fewer.
         sync: simulate in the thread that changed a control (tests, scripts) instead
             of a background worker.
         gains_path: the file "export" writes (editable in the interface).
