@@ -1,7 +1,10 @@
 """``jaxflex tune`` end to end (tiny but real), its resume, and ``montecarlo --gains``.
 
-One short run of the paper robot: 2 Adam steps on a 6 s horizon, a held-out set of 2
-maneuvers; then ``--resume`` to 3 steps, and a Monte Carlo study of the tuned gains.
+One short run of the paper robot: 8 Adam steps on a 6 s horizon, a held-out set of 2
+maneuvers; then ``--resume`` to 10 steps, and a Monte Carlo study of the tuned gains.
+(Adam's first steps cross the actuator limits, which the untuned design touches; the
+penalty brings the run back inside them within a few steps, and the result is the best
+iterate inside: 8 steps leave room for that.)
 """
 
 import json
@@ -14,14 +17,15 @@ from jaxflex._cli import main
 
 TUNE = ["tune", "--t-final", "6", "--t-switch", "3", "--n-save", "11", "--holdout", "2",
         "--checkpoint-every", "1", "--quiet"]
+STEPS = 8
 
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
-    assert main([*TUNE, "--steps", "2", "--out", str(out)]) == 0
+    assert main([*TUNE, "--steps", str(STEPS), "--out", str(out)]) == 0
     first = (out / "history.csv").read_text().splitlines()
-    assert main([*TUNE, "--steps", "3", "--resume", "--out", str(out)]) == 0
+    assert main([*TUNE, "--steps", str(STEPS + 2), "--resume", "--out", str(out)]) == 0
     return out, first
 
 
@@ -46,10 +50,10 @@ def test_tune_writes_its_outputs_and_lowers_the_loss(tuned):
 def test_resume_computes_only_the_remaining_steps(tuned):
     out, first = tuned
     rows = (out / "history.csv").read_text().splitlines()
-    assert len(rows) == 1 + 3
-    assert rows[:3] == first  # the rows before the interruption are kept unchanged
+    assert len(rows) == 1 + STEPS + 2
+    assert rows[: 1 + STEPS] == first  # the rows before the interruption are kept unchanged
     data = json.loads((out / "tuned.json").read_text())
-    assert data["steps"] == 3
+    assert data["steps"] == STEPS + 2
 
 
 def test_montecarlo_runs_the_tuned_gains(tuned, tmp_path, capsys):

@@ -85,11 +85,14 @@ class HoldoutResult:
 
 
 def _stat(values: np.ndarray) -> dict:
+    """Percentiles as order statistics (``inverted_cdf``: a sample's own value, so a
+    settling time of ``inf``, never settled, stays ``inf`` instead of turning NaN in an
+    interpolation), and the fraction of finite values."""
     out = {}
     for q in PERCENTILES:
-        v = float(np.percentile(values, q, axis=0)) if values.ndim == 1 else [
-            float(x) for x in np.percentile(values, q, axis=0)]
-        out[f"p{q}"] = v
+        p = np.percentile(values, q, axis=0, method="inverted_cdf")
+        out[f"p{q}"] = float(p) if values.ndim == 1 else [float(x) for x in p]
+    out["finite_fraction"] = float(np.mean(np.isfinite(values)))
     return out
 
 
