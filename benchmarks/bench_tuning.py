@@ -137,6 +137,11 @@ def main(argv=None) -> int:
             failed("adam", err)
     if "lbfgs" in methods:
         try:
+            # One step of a throwaway tuner compiles the line-search program, so that the
+            # timed run counts run time only.
+            warm = _clock()
+            tn.Tuner(robot, maneuver, config("lbfgs"), weights=weights).step()
+            compile_s = _clock()[1] - warm[1]
             lb = tn.Tuner(robot, maneuver, config("lbfgs"), weights=weights)
             limit = adam_cpu if adam_cpu is not None else budget * t_fwd
             a = _clock()
@@ -145,6 +150,7 @@ def main(argv=None) -> int:
                 history.append(lb.step()["loss"])
             b = _clock()
             out["methods"]["lbfgs"] = {"loss": forward(lb.params), "evaluations": len(history),
+                                       "compile_and_first_step_wall_s": compile_s,
                                        "cpu_s": b[0] - a[0], "wall_s": b[1] - a[1],
                                        "history": history}
             print("lbfgs", out["methods"]["lbfgs"]["loss"], len(history), "steps", flush=True)
