@@ -20,10 +20,13 @@ and only seen at save points) by a penalty of the RELATIVE excess integrated in 
 By default it is the squared hinge ``P(x) = max(x, 0)²``: exactly zero inside the
 limits, continuously differentiable, growing like the squared excess above them. The
 tolerance ``δ = 1e-4`` (:data:`LIMIT_TOLERANCE`) absorbs the error of a measured peak
-used as a limit and the overshoot of the Runge-Kutta stages. The term is exactly 0
+used as a limit and most of the overshoot of the Runge-Kutta stages. The term is 0
 only if no evaluation of the right-hand side (some 26,000 per maneuver, denser than
 any save grid) saw an input above its limit plus ``δ``, so the tuner uses
-``limit == 0`` as its feasibility test. With a softness ``s > 0`` it is the smooth
+``limit <= 0`` as its feasibility test: a stage can still overshoot by more than
+``δ`` where an input jumps (the switch), and under a negative weight of the method
+(Tsit5 has some) that leaves a tiny negative term, ~1e-11 s of unweighted penalty,
+where the solution itself stays inside. With a softness ``s > 0`` it is the smooth
 ``P(x) = (s softplus(x / s))²``, which tends to the hinge as ``s -> 0`` but charges
 ``(0.69 s)²`` at the limit itself.
 
@@ -246,11 +249,10 @@ def active_terms(weights: LossWeights) -> tuple[str, ...]:
 
 #: Relative excess over a limit that the penalty ignores. The penalty is integrated at
 #: every stage of every Runge-Kutta step, and a stage's state is an intermediate
-#: approximation that can overshoot the solution: measured, the inputs at the stages
-#: pass the solution's own peak by a few 1e-5 of it. With this tolerance the design
-#: whose peaks set the limits (:func:`peak_inputs`, accurate to ~1e-7 of the peak)
-#: pays exactly 0, and a limit term of exactly 0 means no input exceeded its limit by
-#: more than 1e-4 of it anywhere.
+#: approximation that can overshoot the solution: measured on the composite design,
+#: the inputs at the stages pass the solution's own peak by a few 1e-5 of it. With
+#: this tolerance the design whose peaks set the limits (:func:`peak_inputs`,
+#: accurate to ~1e-7 of the peak) pays 0 or a negative round-off (module docstring).
 LIMIT_TOLERANCE = 1e-4
 
 
