@@ -17,9 +17,10 @@ evaluation's, measured in this run, interleaved (``cost_ratio``).
 1. Adam (the tuner's default optimizer), ``--steps`` steps;
 2. L-BFGS (``optax.lbfgs`` with its zoom line search), stepped until it has spent
    Adam's CPU time;
-3. CMA-ES (pycma, ``pip install cma``; the ``bench`` extra), ``sigma0`` 0.3 in the
-   unconstrained space, until the budget is spent;
-4. random search (``tuning.random_search``, (1+1)-ES), the same budget.
+3. CMA-ES (pycma, ``pip install cma``; the ``bench`` extra), ``sigma0 = --sigma`` in
+   the unconstrained space, until the budget is spent;
+4. random search (``tuning.random_search``, (1+1)-ES, initial step ``--sigma``), the
+   same budget.
 
 Reported per method: the best loss reached (the tuner's: its selected, feasible
 iterate), the evaluations, the CPU and wall time; and the per-step cost of Adam
@@ -59,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="adam,lbfgs,cma,random")
     ap.add_argument("--t-final", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sigma", type=float, default=0.3,
+                    help="initial step of CMA-ES and random search, in log-gain units")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -109,7 +112,8 @@ def main(argv=None) -> int:
            "steps": args.steps, "t_final": args.t_final, "cost_ratio": ratio,
            "forward_cpu_s": t_fwd, "value_and_grad_cpu_s": t_vg,
            "value_and_grad_wall_s": float(np.median(vg_wall)),
-           "budget_forward_equivalents": budget, "untuned_loss": untuned, "methods": {}}
+           "budget_forward_equivalents": budget, "untuned_loss": untuned, "sigma": args.sigma,
+           "methods": {}}
 
     adam_cpu = None
 
@@ -176,7 +180,7 @@ def main(argv=None) -> int:
                     k += n
                 return eqx.combine(jax.tree.unflatten(treedef, parts), static)
 
-            es = cma.CMAEvolutionStrategy(x0[~frozen], 0.3, {"seed": args.seed + 1,
+            es = cma.CMAEvolutionStrategy(x0[~frozen], args.sigma, {"seed": args.seed + 1,
                                                              "verbose": -9})
             full = x0.copy()
             best, n_eval = untuned, 0
@@ -203,7 +207,7 @@ def main(argv=None) -> int:
     if "random" in methods:
         try:
             a = _clock()
-            rs = tn.random_search(forward, start, budget, sigma=0.3, seed=args.seed)
+            rs = tn.random_search(forward, start, budget, sigma=args.sigma, seed=args.seed)
             b = _clock()
             out["methods"]["random"] = {"loss": rs.loss, "evaluations": budget,
                                         "cpu_s": b[0] - a[0], "wall_s": b[1] - a[1],
