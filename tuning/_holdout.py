@@ -99,7 +99,7 @@ def _stat(values: np.ndarray) -> dict:
 def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: LossWeights,
             options: SimOptions, *, n: int = 256, seed: int = 1,
             scatter: jf.Scatter | None = None, chunk: int = 32,
-            progress: bool = True) -> HoldoutResult:
+            max_steps: int | None = None, progress: bool = True) -> HoldoutResult:
     """Simulate every design on the same ``n`` held-out samples and compare them.
 
     Args:
@@ -112,6 +112,11 @@ def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: Loss
         seed: their Monte Carlo seed (use one the tuner did not draw from).
         scatter: the perturbation model (default ``jaxflex.Scatter()``).
         chunk: samples per compiled batch.
+        max_steps: step limit of each sample and phase; default ``1000 * t_final``
+            steps, at least 2,000 (the step budget of :func:`jaxflex.monte_carlo`'s
+            chunks). Under ``vmap`` a chunk runs as many steps as its slowest sample, so
+            one sample that grinds on would hold the whole chunk; a sample that hits
+            the limit is reported (``MAX_STEPS``) and left out of the comparison.
         progress: show a tqdm bar (samples/s and ETA).
 
     Returns:
@@ -135,7 +140,11 @@ def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: Loss
             raise ValueError(f"designs[{name!r}] = {params!r}; expected tuning.TunableParams")
         params.check(robot)
     weights.check(robot)
-    options = dataclasses.replace(options, n_save=HOLDOUT_N_SAVE)
+    if max_steps is None:
+        max_steps = min(options.max_steps, max(2000, int(1000 * options.t_final)))
+    if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps = {max_steps!r}; expected an integer >= 1")
+    options = dataclasses.replace(options, n_save=HOLDOUT_N_SAVE, max_steps=int(max_steps))
     size = min(int(chunk), int(n))
     n_chunks = -(-int(n) // size)
     bar = None
