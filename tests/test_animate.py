@@ -165,9 +165,7 @@ def test_cli_mistakes_exit_2_with_one_line(argv, match, capsys):
 
 
 def test_cli_help_states_units_and_defaults(capsys):
-    with pytest.raises(SystemExit) as info:
-        main(["animate", "--help"])
-    assert info.value.code == 0
+    assert main(["animate", "--help"]) == 0  # --help exits 0, as a return code
     text = " ".join(capsys.readouterr().out.split())
     for piece in ("simulated horizon, s (default: 20)", "EI = 120 N m^2",
                   "(default: maneuver.gif)", "switching time of the stabilizer, s"):

@@ -256,9 +256,7 @@ def test_cli_bad_horizon_exits_2(tmp_path, capsys):
 
 
 def test_cli_help_states_defaults_and_units(capsys):
-    with pytest.raises(SystemExit) as exc:
-        _cli.main(["reproduce", "--help"])
-    assert exc.value.code == 0
+    assert _cli.main(["reproduce", "--help"]) == 0  # --help exits 0, as a return code
     text = " ".join(capsys.readouterr().out.split())  # undo argparse's line wrapping
     assert "--printed-stiffness" in text and "EI = 120 N m^2" in text
     assert "(default: reproduction)" in text and "horizon, s" in text

@@ -282,7 +282,7 @@ def test_lambda_e_is_tuned_only_with_initial_errors(runs):
 def test_batches_are_the_monte_carlo_samples():
     """Sample j >= 1 of the batch of step t is monte_carlo's sample t (B - 1) + j - 1."""
     robot, maneuver, _ = tiny_problem()
-    ctrl = jf.paper_controller(robot, "composite", T_SWITCH)
+    ctrl = jf.paper_controller(robot, "composite", 0.1)  # the draw is checked, not the run
     mc = jf.monte_carlo(robot, ctrl, 6, maneuver=maneuver, seed=9, t_final=0.2, chunk=6,
                         distribution=SCATTER, progress=False, save_tips=False, n_save=2)
     tuner = make_tuner(seed=9, batch_size=3)

@@ -16,7 +16,8 @@ NaN) is skipped: the parameters and optimizer state stay as they were, the count
 up and a log line says so.
 
 The result of a run is the last iterate whose scored runs kept every input within
-its limits (limit term 0, see :mod:`tuning._loss`); with a deterministic loss
+its limits (limit term 0, see :mod:`tuning._loss`; under a soft penalty, every
+iterate); with a deterministic loss
 (a batch of 1, or a fixed batch: ``TuneConfig.resample=False``) it is the lowest-loss
 such iterate.
 
@@ -572,7 +573,8 @@ class Tuner:
 
         The row's losses and terms are those of the parameters before the update: the
         batch mean (``loss``, the terms) and the nominal sample's (``loss_nominal``);
-        ``feasible`` says whether their limit term is 0 (or below); ``t_switch`` is after
+        ``feasible`` says whether their limit term is 0 (or below; every iterate
+        is feasible under a soft penalty); ``t_switch`` is after
         the update. With a line-search optimizer the terms are not computed (NaN).
         """
         t0 = time.perf_counter()
@@ -591,8 +593,10 @@ class Tuner:
             losses = np.asarray(aux["losses"])
             n_failed = int(np.sum(np.asarray(aux["status"]) != 0))
             # No positive excess anywhere; a negative value is the quadrature of a
-            # stage's overshoot under a negative Runge-Kutta weight (tuning._loss).
-            feasible = float(terms["limit"]) <= 0.0
+            # stage's overshoot under a negative Runge-Kutta weight (tuning._loss). A
+            # soft (softplus) penalty is never exactly 0: it alone holds the limits.
+            feasible = (float(terms["limit"]) <= 0.0
+                        or float(self.weights.limit_softness) > 0)
         gnorm = float(np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in jax.tree.leaves(grads))))
         loss_f = float(loss)
         finite = np.isfinite(loss_f) and np.isfinite(gnorm)
