@@ -293,7 +293,10 @@ def test_batches_are_the_monte_carlo_samples():
             for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x, j=j: x[j], batch)),
                             jax.tree.leaves(jax.tree.map(lambda x, i=index: x[i],
                                                          mc.samples))):
-                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+                # The same keys and model; the two draws are different compiled
+                # programs, and XLA contracts some multiply-adds in one and not in the
+                # other (up to 6 ulp seen, 2e-16 relative).
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=0)
     nominal = jax.tree.map(lambda x: x[0], tuner.batch(1))
     assert np.all(np.asarray(nominal.maneuver.y0) == np.asarray(maneuver.y0))
     assert float(nominal.robot.EI[0]) == float(robot.EI[0])
