@@ -75,7 +75,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--fixed-batch", action="store_true",
                         help="score the first batch at every step (a deterministic loss: "
                         "allows --optimizer lbfgs with --batch > 1) instead of drawing new "
-                        "maneuvers at each step")
+                        "maneuvers at each step; the limits (the untuned peaks on the first "
+                        "batch) hold for the untuned design only on that batch")
     parser.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
                         help="adam (normalized gradient, --lr) or lbfgs (optax.lbfgs with "
                         "its zoom line search; for --batch 1, whose loss is deterministic)")
