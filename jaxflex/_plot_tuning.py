@@ -116,14 +116,14 @@ def plot_maneuver_comparison(before, after, *, labels: tuple[str, str] = ("paper
 
 
 def plot_holdout_histograms(per_sample: Mapping[str, Mapping[str, np.ndarray]], *,
-                            input_labels: Sequence[str] | None = None, title: str = ""):
+                            title: str = ""):
     """Histograms of the held-out maneuvers, one colour per design (e.g. untuned, tuned).
 
     Args:
         per_sample: ``tuning.HoldoutResult.per_sample``: per design, ``loss``,
-            ``status``, ``settling_time``, ``peak_tip`` and ``peak_u`` (n, m).
-        input_labels: names of the inputs; the panel of peak inputs shows the largest
-            peak of each sample relative to the first design's median peak per input.
+            ``status``, ``settling_time``, ``peak_tip`` and ``peak_u`` (n, m). The
+            panel of peak inputs shows each sample's largest peak relative to the first
+            design's median peak of that input.
         title: figure title.
 
     Returns:
