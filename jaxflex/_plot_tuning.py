@@ -141,9 +141,9 @@ def plot_holdout_histograms(per_sample: Mapping[str, Mapping[str, np.ndarray]], 
     panels = [
         ("loss", "loss (tuner's objective)", True, lambda r: np.asarray(r["loss"])),
         ("settling_time", "settling time [s]", False, lambda r: np.asarray(r["settling_time"])),
-        ("peak_tip", "peak tip deflection [mm]", False,
+        ("peak_tip", "peak tip deflection [mm]", True,
          lambda r: 1e3 * np.asarray(r["peak_tip"])),
-        ("peak_u", f"largest peak |u_k| / {names[0]} median", False,
+        ("peak_u", f"largest peak |u_k| / {names[0]} median", True,
          lambda r: np.max(np.asarray(r["peak_u"]) / ref_u, axis=1)),
     ]
     for ax, (_, label, log, get) in zip(axes, panels):
