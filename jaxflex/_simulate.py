@@ -178,9 +178,9 @@ def _state_norm(error) -> Array:
     """The step controller's error norm: RMS over the state (z, zd, the integral of the
     tracking error) with the running cost's error counted as 0.
 
-    The cost is integrated alongside, but it does not choose the steps: a run's step
-    sequence is then the same whatever the cost's weights, so a loss is exactly linear
-    in its weights (the tuner normalizes by them). Without a running cost the cost's
+    The cost is integrated alongside, but it does not choose the steps: within one
+    compiled program a run's step sequence is then the same whatever the cost's
+    weights (the tuner normalizes by them). Without a running cost the cost's
     error is 0 anyway, and the norm is diffrax's default (optimistix's ``rms_norm``) of
     the whole state."""
     z, zd, xs, cost = error

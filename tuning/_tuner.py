@@ -497,9 +497,8 @@ class Tuner:
                              "its peaks cannot set the limits")
         unit = LossWeights(u_limit=u_limit, t_from=t_from).replace(
             tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
-        # The cost does not choose the solver's steps (jaxflex.simulate), so the terms
-        # are exactly linear in the weights: normalized, the untuned terms are 1 to
-        # round-off.
+        # The cost does not choose the solver's steps (jaxflex.simulate), so the weights
+        # do not move the steps: normalized, each untuned term is 1 to round-off.
         terms = self._terms(unit, batch)
         weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
                                      limit_weight=limit_weight)
