@@ -37,10 +37,20 @@ HOLDOUT_N_SAVE = 4001
 PERCENTILES = (50, 95)
 
 
+def check_seed(seed) -> None:
+    """Raise ``ValueError`` unless ``seed`` is a Monte Carlo seed (``jax.random.key``
+    takes ``0 <= seed < 2**32``)."""
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not (
+        0 <= seed < 2**32
+    ):
+        raise ValueError(f"seed = {seed!r}; expected an integer in [0, 2**32)")
+
+
 def draw_samples(robot: jf.Robot, maneuver: jf.Maneuver, indices, *, seed: int,
                  scatter: jf.Scatter | None = None) -> jf.Sample:
     """The Monte Carlo samples of ``indices`` (those of ``jaxflex.monte_carlo`` with the
     same seed and scatter), stacked along a leading axis."""
+    check_seed(seed)
     scatter = jf.Scatter() if scatter is None else scatter
 
     def one(index):
@@ -131,8 +141,7 @@ def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: Loss
     for name, value in (("n", n), ("chunk", chunk)):
         if not isinstance(value, (int, np.integer)) or value < 1:
             raise ValueError(f"{name} = {value!r}; expected an integer >= 1")
-    if not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
-        raise ValueError(f"seed = {seed!r}; expected an integer in [0, 2**32)")
+    check_seed(seed)
     if not designs:
         raise ValueError("designs is empty; expected {name: TunableParams}")
     for name, params in designs.items():

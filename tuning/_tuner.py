@@ -49,7 +49,7 @@ import optax
 import jaxflex as jf
 
 from ._checkpoint import load_checkpoint, save_checkpoint
-from ._holdout import draw_samples
+from ._holdout import check_seed, draw_samples
 from ._loss import (
     DEFAULT_LIMIT_WEIGHT,
     TERMS,
@@ -88,7 +88,7 @@ def draw_batch(robot: jf.Robot, maneuver: jf.Maneuver, size: int, *, seed: int =
                          "has no loss)")
     if not isinstance(first_index, (int, np.integer)) or first_index < 0:
         raise ValueError(f"first_index = {first_index!r}; expected an integer >= 0")
-    _check_seed(seed)
+    check_seed(seed)
     nominal = jf.Scatter.none().sample(jax.random.key(0), robot, maneuver)
     stack = jax.tree.map(lambda x: x[None], nominal)
     if size > 1:
@@ -96,13 +96,6 @@ def draw_batch(robot: jf.Robot, maneuver: jf.Maneuver, size: int, *, seed: int =
                              scatter=scatter)
         stack = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), stack, drawn)
     return stack
-
-
-def _check_seed(seed) -> None:
-    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not (
-        0 <= seed < 2**32
-    ):
-        raise ValueError(f"seed = {seed!r}; expected an integer in [0, 2**32)")
 
 
 def has_initial_errors(robot: jf.Robot, maneuver: jf.Maneuver, scatter: jf.Scatter | None,
@@ -303,7 +296,7 @@ class TuneConfig:
             raise ValueError(
                 f"checkpoint_every = {self.checkpoint_every!r}; expected an integer >= 1"
             )
-        _check_seed(self.seed)
+        check_seed(self.seed)
         if self.scatter is not None and not isinstance(self.scatter, jf.Scatter):
             raise ValueError(f"scatter = {self.scatter!r}; expected a jaxflex.Scatter or None")
         if not isinstance(self.optimizer_name, str) or not self.optimizer_name:
