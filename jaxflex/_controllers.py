@@ -23,87 +23,60 @@ law is evaluated (the phase is the same for every sample of a batch, so the cond
 stays a branch under ``vmap``).
 """
 
-from __future__ import annotations
-
 import abc
 from collections.abc import Callable
+from typing import ClassVar, Literal, NamedTuple, get_args
 
 import equinox as eqx
+from equinox import AbstractVar
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._checks import _show, check_finite, check_shape, is_concrete
 from ._custom_types import Array, Float, PyTree
-from ._linalg import lu_solve, matvec, spd_solve
+from ._linalg import lu_solve, matvec
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver, reference
-from ._mechanics import (
-    _damping_diag,
-    _input_matrix,
-    _mass_and_bias,
-    _stiffness_diag,
-)
+from ._plant import Plant
+from ._plant import closed_loop as closed_loop  # noqa: F401  (jaxflex/_simulate.py's import)
+from ._plant import solve_plant as solve_plant  # noqa: F401  (likewise)
 from ._robot import Robot
 
-__all__ = [
-    "AbstractController",
-    "Plant",
-    "closed_loop",
-    "inverse_control",
-    "solve_plant",
-    "OpenLoop",
-    "PaperController",
-    "STABILIZERS",
-    "paper_controller",
-    "paper_composite_weights",
-]
+#: The stabilizers of :class:`PaperController` (docs/model.md §6).
+Stabilizer = Literal["none", "composite", "composite_only", "decoupled", "velocity"]
 
-STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
+#: The values of :data:`Stabilizer`, in the order the paper's experiments run.
+STABILIZERS: tuple[Stabilizer, ...] = get_args(Stabilizer)
+
+
+class _Design(NamedTuple):
+    """What a stabilizer is made of: the one place its name is read."""
+
+    switched: bool  # a second law takes over at t_switch
+    uses_inverse: bool  # the inverse controller runs (in phase 0 at least)
+    # The stabilizing law: "F", the composite LQR on all inputs; "K_f", the decoupled
+    # LQR on the link actuators; "velocity", velocity feedback on them; None: none.
+    law: Literal["F", "K_f", "velocity"] | None
+
+
+_DESIGNS: dict[str, _Design] = {
+    "none": _Design(switched=False, uses_inverse=True, law=None),
+    "composite": _Design(switched=True, uses_inverse=True, law="F"),
+    "composite_only": _Design(switched=False, uses_inverse=False, law="F"),
+    "decoupled": _Design(switched=True, uses_inverse=True, law="K_f"),
+    "velocity": _Design(switched=True, uses_inverse=True, law="velocity"),
+}
+
+
+def check_stabilizer(stabilizer) -> None:
+    """Raise ``ValueError`` unless ``stabilizer`` is one of :data:`STABILIZERS`."""
+    if stabilizer not in _DESIGNS:
+        raise ValueError(f"stabilizer = {stabilizer!r}; expected one of {STABILIZERS}")
 
 
 def _f64(x):
     return jnp.asarray(x, dtype=jnp.float64)
-
-
-class Plant(eqx.Module):
-    """The plant at one state: ``M``, ``f0`` and ``E``.
-
-    ``f0 = -h - K q - C qd`` is the unforced generalized force, so the dynamics are
-    ``M zdd = f0 + E u``. A law should gather its right-hand sides into one
-    :meth:`solve` (one factorization of ``M``); it pays only for the columns it asks for.
-    """
-
-    M: Float[Array, "n n"]
-    f0: Float[Array, " n"]
-    E: Float[Array, "n m"]
-
-    def solve(self, b):
-        """``M^-1 b`` for ``b`` (n,) or (n, k) (elementwise Cholesky, :func:`spd_solve`)."""
-        return spd_solve(self.M, b)
-
-    def acceleration(self, u):
-        """``zdd = M^-1 (f0 + E u)``."""
-        return self.solve(self.f0 + matvec(self.E, u))
-
-    @property
-    def S0(self):
-        """``M^-1 f0``, (n,)."""
-        return self.solve(self.f0)
-
-    @property
-    def SE(self):
-        """``M^-1 E``, (n, m)."""
-        return self.solve(self.E)
-
-
-def solve_plant(robot: Robot, z, zd) -> Plant:
-    """``Plant`` at ``(z, zd)``: ``M``, ``f0`` and ``E``."""
-    M, h = _mass_and_bias(robot, z, zd)
-    p = robot.p
-    elastic = _stiffness_diag(robot) * z[p:] + _damping_diag(robot) * zd[p:]
-    f0 = -h - jnp.concatenate([jnp.zeros(p), elastic])
-    return Plant(M=M, f0=f0, E=_input_matrix(robot, z))
 
 
 class AbstractController(eqx.Module):
@@ -113,11 +86,22 @@ class AbstractController(eqx.Module):
     single law over the whole run, or the time ``t_s`` (s) at which phase 0 hands
     over to phase 1. The driver integrates the phases as separate solves joined at
     ``t_s``, so the discontinuity is never stepped over and ``d/dt_s`` is exact.
+
+    A subclass implements :meth:`control`, the one abstract law method, and says
+    whether the law inverts the decoupling matrix ``D = C0 M^-1 E1``: ``uses_inverse``
+    (a field, a property or a ``ClassVar[bool]``). The simulation checks D's health
+    only for a law that inverts it, so a state feedback is never stopped for a
+    singular D. Concrete controllers are final (not subclassed), as in equinox.
+
+    Attributes:
+        uses_inverse: whether the law inverts D (then its health is checked).
     """
 
-    @abc.abstractmethod
+    uses_inverse: AbstractVar[bool]
+
     def prepare(self, robot: Robot, maneuver: Maneuver) -> PyTree:
-        """Gains computed once per simulation (differentiable); any pytree."""
+        """Gains computed once per simulation (differentiable); any pytree. Default: none."""
+        return None
 
     @abc.abstractmethod
     def control(self, phase, t, z, zd, xs, robot: Robot, maneuver: Maneuver, prepared,
@@ -146,21 +130,8 @@ class AbstractController(eqx.Module):
         """``t_s`` in s, or ``None`` for a single-phase law."""
         return None
 
-    @property
-    def uses_inverse(self) -> bool:
-        """Whether the law inverts the decoupling matrix D (then its health is checked)."""
-        return True
-
     def check(self, robot: Robot, maneuver: Maneuver, t_final: float) -> None:
         """Raise ``ValueError`` for gains or sizes that do not fit ``robot``."""
-
-
-def closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared):
-    """``(zdd, u)`` of the closed loop at one state (one factorization of ``M``)."""
-    plant = solve_plant(robot, z, zd)
-    u, zdd = controller.control_and_acceleration(phase, t, z, zd, xs, robot, maneuver,
-                                                 prepared, plant)
-    return zdd, u
 
 
 class Prepared(AbstractController):
@@ -205,13 +176,7 @@ class OpenLoop(AbstractController):
     """
 
     fn: Callable
-
-    @property
-    def uses_inverse(self) -> bool:
-        return False
-
-    def prepare(self, robot, maneuver):
-        return None
+    uses_inverse: ClassVar[bool] = False
 
     def control(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
         u = jnp.asarray(self.fn(t, z, zd), dtype=jnp.float64)
@@ -306,7 +271,7 @@ class PaperController(AbstractController):
         ``u_f = -velocity_gain E22^T q'``.
 
     Attributes:
-        stabilizer: one of :data:`STABILIZERS` (static).
+        stabilizer: a :data:`Stabilizer`, one of :data:`STABILIZERS` (static).
         lambda_e: triple pole of the tracking error dynamics, 1/s (> 0).
         t_switch: switching time, s.
         Q, R: composite LQR weights, (2n, 2n) and (m, m).
@@ -314,7 +279,7 @@ class PaperController(AbstractController):
         velocity_gain: ``lambda`` of the velocity feedback, N m s (per unit modal rate).
     """
 
-    stabilizer: str = eqx.field(static=True)
+    stabilizer: Stabilizer = eqx.field(static=True)
     lambda_e: Float[Array, ""] = eqx.field(converter=_f64)
     t_switch: Float[Array, ""] = eqx.field(converter=_f64)
     Q: Float[Array, "2n 2n"] = eqx.field(converter=_as_weight_matrix)
@@ -324,18 +289,19 @@ class PaperController(AbstractController):
     velocity_gain: Float[Array, ""] = eqx.field(converter=_f64)
 
     def __check_init__(self):
-        if self.stabilizer not in STABILIZERS:
-            raise ValueError(f"stabilizer = {self.stabilizer!r}; expected one of {STABILIZERS}")
+        check_stabilizer(self.stabilizer)
 
     # --------------------------------------------------------------- interface
     @property
+    def _design(self) -> _Design:
+        return _DESIGNS[self.stabilizer]
+
+    @property
     def uses_inverse(self) -> bool:
-        return self.stabilizer != "composite_only"
+        return self._design.uses_inverse
 
     def switch_time(self):
-        if self.stabilizer in ("none", "composite_only"):
-            return None
-        return self.t_switch
+        return self.t_switch if self._design.switched else None
 
     def check(self, robot, maneuver, t_final):
         check_finite("lambda_e", self.lambda_e)
@@ -348,10 +314,11 @@ class PaperController(AbstractController):
                     f"t_switch = {_show(self.t_switch)} s; expected 0 <= t_switch <= "
                     f"t_final = {t_final} s"
                 )
-        if self.stabilizer in ("composite", "composite_only"):
+        law = self._design.law
+        if law == "F":
             _check_matrix("Q", self.Q, 2 * robot.n, definite=False)
             _check_matrix("R", self.R, robot.m, definite=True)
-        if self.stabilizer == "decoupled":
+        if law == "K_f":
             if robot.nq == 0 or robot.n_actuators == 0:
                 raise ValueError(
                     "stabilizer 'decoupled' needs flexible links with link actuators; robot has "
@@ -359,7 +326,7 @@ class PaperController(AbstractController):
                 )
             _check_matrix("Q_f", self.Q_f, 2 * robot.nq, definite=False)
             _check_matrix("R_f", self.R_f, robot.n_actuators, definite=True)
-        if self.stabilizer == "velocity":
+        if law == "velocity":
             check_finite("velocity_gain", self.velocity_gain)
             if is_concrete(self.velocity_gain) and not float(self.velocity_gain) >= 0:
                 raise ValueError(
@@ -370,10 +337,10 @@ class PaperController(AbstractController):
         from ._riccati import lqr
 
         gains = {}
-        if self.stabilizer in ("composite", "composite_only"):
+        if self._design.law == "F":
             A, B = _linearize(robot, maneuver.y_target)
             gains["F"] = lqr(A, B, self.Q, self.R, eigenvalues=False).K
-        if self.stabilizer == "decoupled":
+        if self._design.law == "K_f":
             model = _decoupled_model(robot, maneuver.y_target)
             gains["K_f"] = lqr(model.A_f, model.B_f, self.Q_f, self.R_f, eigenvalues=False).K
         return gains
@@ -385,15 +352,15 @@ class PaperController(AbstractController):
 
     def control_and_acceleration(self, phase, t, z, zd, xs, robot, maneuver, prepared, plant):
         p = robot.p
-        kind = self.stabilizer
-        if kind in ("composite", "composite_only"):
+        law = self._design.law
+        if law == "F":
 
             def lqr_law():
                 x_err = jnp.concatenate([z - maneuver.target_state(robot), zd])
                 u = -matvec(prepared["F"], x_err)
                 return u, plant.acceleration(u)
 
-            if kind == "composite_only":
+            if not self._design.uses_inverse:  # composite_only
                 return lqr_law()
 
             def inverse_law():
@@ -402,9 +369,9 @@ class PaperController(AbstractController):
 
             # Only the active law runs (a where would evaluate both at every step).
             return jax.lax.cond(phase > 0.5, lqr_law, inverse_law)
-        if kind == "none":
+        if law is None:
             u_f = jnp.zeros(robot.n_actuators)
-        elif kind == "decoupled":
+        elif law == "K_f":
             u_f = phase * (-matvec(prepared["K_f"], jnp.concatenate([z[p:], zd[p:]])))
         else:  # velocity feedback, u_f = -lambda E22^T q'
             u_f = phase * (-self.velocity_gain * matvec(plant.E[p:, p:].T, zd[p:]))
@@ -413,7 +380,7 @@ class PaperController(AbstractController):
 
 def paper_controller(
     robot: Robot,
-    stabilizer: str = "composite",
+    stabilizer: Stabilizer = "composite",
     t_switch: float = 5.0,
     *,
     lambda_e: float = 1.0,
@@ -439,8 +406,7 @@ def paper_controller(
     Raises:
         ValueError: unknown stabilizer, or gains of the wrong size or sign.
     """
-    if stabilizer not in STABILIZERS:
-        raise ValueError(f"stabilizer = {stabilizer!r}; expected one of {STABILIZERS}")
+    check_stabilizer(stabilizer)
     q_def, r_def = paper_composite_weights(robot)
     qf_def, rf_def = paper_decoupled_weights(robot)
     ctrl = PaperController(

@@ -7,7 +7,11 @@ actuators, ``N`` links, ``T`` save times, ``B`` batch.
 
 from typing import Any
 
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array as Array
+from jaxtyping import ArrayLike as ArrayLike
+from jaxtyping import Bool as Bool
+from jaxtyping import Float as Float
+from jaxtyping import Int as Int
 
 Scalar = Float[Array, ""]
 ScalarLike = Float[ArrayLike, ""]
@@ -17,17 +21,3 @@ Inputs = Float[Array, " m"]
 Outputs = Float[Array, " p"]
 PyTree = Any
 
-__all__ = [
-    "Array",
-    "ArrayLike",
-    "Bool",
-    "Coordinates",
-    "Float",
-    "Inputs",
-    "Int",
-    "Outputs",
-    "PyTree",
-    "Scalar",
-    "ScalarLike",
-    "Velocities",
-]

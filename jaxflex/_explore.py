@@ -594,7 +594,7 @@ class Explorer(widgets.VBox):
         return f"<table style='font-size:85%'>{rows}</table>"
 
     def _draw(self, run: Run) -> None:
-        from ._plot_reproduce import plot_snapshots
+        from .plot._reproduce import plot_snapshots
 
         if self._figure is None:
             self._setup_figure()
@@ -721,7 +721,7 @@ class Explorer(widgets.VBox):
             return False
         import matplotlib.pyplot as plt
 
-        from ._animate import animate
+        from .plot._animate import animate
 
         try:
             anim = animate(run.trajectory, run.robot, max_frames=self._frames, dpi=60,

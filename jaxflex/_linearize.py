@@ -26,8 +26,6 @@ from ._mechanics import (
 )
 from ._robot import Robot, validate_robot
 
-__all__ = ["Linearization", "DecoupledModel", "linearize", "decoupled_model"]
-
 
 class Linearization(NamedTuple):
     """``x' = A (x - x*) + B u`` with ``x = (z, zd)``."""

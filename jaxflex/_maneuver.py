@@ -15,8 +15,6 @@ import numpy as np
 from ._checks import check_finite, check_positive, check_shape, is_concrete
 from ._custom_types import Array, Float
 
-__all__ = ["Maneuver", "s_curve", "reference"]
-
 
 def _f64(x):
     return None if x is None else jnp.asarray(x, dtype=jnp.float64)

@@ -35,22 +35,6 @@ from ._linalg import matvec, spd_solve
 from ._modes import cantilever_roots, modal_integrals
 from ._robot import Robot, validate_robot
 
-__all__ = [
-    "mass_matrix",
-    "bias_forces",
-    "stiffness_matrix",
-    "damping_matrix",
-    "input_matrix",
-    "forward_dynamics",
-    "energy",
-    "momentum",
-    "center_of_mass",
-    "tip_deflections",
-    "arm_points",
-    "payload_position",
-    "output_matrix",
-]
-
 
 def _rot(t):
     c, s = jnp.cos(t), jnp.sin(t)

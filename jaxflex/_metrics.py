@@ -23,14 +23,6 @@ from ._mechanics import energy, mass_matrix
 from ._robot import Robot
 from ._simulate import Status, Trajectory
 
-__all__ = [
-    "Metrics",
-    "SETTLE_POSITION",
-    "SETTLE_ANGLE",
-    "SETTLE_TIP",
-    "trajectory_metrics",
-]
-
 #: Settling band of the position outputs ``x0, y0`` around their target, m.
 SETTLE_POSITION = 1e-3
 #: Settling band of the angle outputs ``th_0 .. th_N`` around their target, rad (0.1°).
@@ -165,26 +157,36 @@ def metric_names(metrics: Metrics, robot: Robot | None = None) -> dict[str, np.n
     return out
 
 
-def output_labels(p: int) -> list[str]:
-    """``x0, y0, th0, th1 .. thN`` for ``p = 3 + N`` outputs."""
-    return ["x0", "y0"] + [f"th{i}" for i in range(p - 2)]
+def output_names(n_links: int) -> list[str]:
+    """Names of the outputs ``y = (x0, y0, th_0, th_1 .. th_N)`` (docs/model.md §1).
+
+    The one label scheme of the outputs: the figures, ``summary.json`` of
+    ``reproduce`` and the metric columns of ``monte_carlo`` all use it.
+    """
+    return ["x0", "y0"] + [f"th_{i}" for i in range(n_links + 1)]
 
 
-def input_labels(m: int, n_links: int) -> list[str]:
-    """``Fx, Fy, T1 .. T{N+1}, a1 .. as`` for ``m`` inputs of a robot with ``n_links``."""
-    rigid = ["Fx", "Fy"] + [f"T{i}" for i in range(1, n_links + 2)]
-    return rigid + [f"a{k}" for k in range(1, m - len(rigid) + 1)]
+def input_names(n_links: int, n_actuators: int) -> list[str]:
+    """Names of the inputs ``u = (Fx, Fy, T1, T2 .. T_{N+1}, u1 .. us)`` (docs/model.md §4).
+
+    The one label scheme of the inputs, used wherever :func:`output_names` is.
+    """
+    return (
+        ["Fx", "Fy"]
+        + [f"T{i}" for i in range(1, n_links + 2)]
+        + [f"u{k}" for k in range(1, n_actuators + 1)]
+    )
 
 
 def component_labels(field: str, size: int, robot: Robot | None = None) -> list[str]:
     """Readable labels of the components of a vector metric."""
     if field in ("max_tracking_error", "final_error"):
-        return output_labels(size)
+        return output_names(size - 3)
     if field == "peak_tip_deflection":
         return [f"link{i + 1}" for i in range(size)]
     if field == "peak_input":
         n_links = robot.n_links if robot is not None else None
         if n_links is None:
             return [f"u{k}" for k in range(size)]
-        return input_labels(size, n_links)
+        return input_names(n_links, size - n_links - 3)
     return [str(k) for k in range(size)]

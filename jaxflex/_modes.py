@@ -29,8 +29,6 @@ import numpy as np
 
 from ._checks import _show, check_finite, check_positive, is_concrete
 
-__all__ = ["cantilever_roots", "mode_shape", "mode_slope", "mode_curvature", "modal_integrals"]
-
 
 def _check_n_modes(n_modes) -> None:
     if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or n_modes < 0:

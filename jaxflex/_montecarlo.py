@@ -135,17 +135,6 @@ from ._robot import Robot, validate_robot
 from ._simulate import DEFAULT_MAX_STEPS, Status, simulate, status_message
 from ._xla import FORWARD_COMPILER_OPTIONS, jaxlib_version
 
-__all__ = [
-    "AbstractScatter",
-    "Scatter",
-    "Sample",
-    "MonteCarloResult",
-    "monte_carlo",
-    "summarize",
-    "perturbations",
-    "save_npz",
-]
-
 _BATCH = "batch"  # the mesh axis name
 
 #: ``MonteCarloResult.num_steps`` of a sample that was not simulated (its status is
@@ -433,9 +422,9 @@ def perturbations(result: MonteCarloResult) -> dict[str, np.ndarray]:
             name = field if rel.shape[1] == 1 else f"{field}[link{k + 1}]"
             out[name] = rel[:, k]
     p = nominal_r.p
-    from ._metrics import output_labels
+    from ._metrics import output_names
 
-    labels = output_labels(p)
+    labels = output_names(p - 3)
     zero_n = np.zeros(nominal_r.n)
     for field, nom, lab in (
         ("y0", np.asarray(nominal_m.y0), labels),

@@ -1,4 +1,4 @@
-"""Reproduce the paper's five experiments: figures, ``summary.json`` and ``summary.md``.
+"""The paper's five experiments: their runs and their summaries (``summary.json``, ``summary.md``).
 
 The experiments (docs/model.md §6–§7) on the paper robot and the paper maneuver:
 
@@ -15,16 +15,17 @@ experiment is integrated in two phases joined at 5 s, the switching time and the
 end of the reference; for ``none`` and ``composite_only`` the law is the same in
 both phases, so the join only restarts the step-size controller there.
 
-This module imports the plotting module; the library never imports this one.
+Their figures and :func:`jaxflex.reproduce`, which writes figures and summaries to a
+folder, live in the plotting layer (``jaxflex/plot/_reproduce.py``).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import tempfile
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -36,12 +37,10 @@ from ._controllers import paper_controller as _paper_controller
 from ._custom_types import Array, Float, Int
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver
-from ._plot_reproduce import input_names, output_names
+from ._metrics import input_names, output_names
 from ._riccati import lqr
 from ._robot import Robot
 from ._simulate import Trajectory, simulate, status_message
-
-__all__ = ["EXPERIMENTS", "EXPERIMENT_TITLES", "reproduce", "run_experiments", "summarize"]
 
 #: The five experiments, in the order they are run and reported.
 EXPERIMENTS = ("none", "composite", "composite_only", "decoupled", "velocity")
@@ -78,6 +77,9 @@ class _PaperExperiments(AbstractController):
     t_switch: Float[Array, ""]
     F: Float[Array, "m 2n"]
     K_f: Float[Array, "s 2nq"]
+    # Four of the five laws invert D, and the index is traced: D's health is checked
+    # for every experiment.
+    uses_inverse: ClassVar[bool] = True
 
     def switch_time(self):
         return self.t_switch
@@ -381,122 +383,3 @@ def _markdown(summary: dict) -> str:
     if "figures" in summary:
         lines += ["", "## Figures", ""] + [f"- [{f}]({f})" for f in summary["figures"]]
     return "\n".join(lines) + "\n"
-
-
-def _write_figures(path: Path, robot, trajs, summary, progress=False) -> list[str]:
-    """All figures as PNG files in ``path``; returns the file names."""
-    import matplotlib.pyplot as plt
-    from tqdm.auto import tqdm
-
-    from ._geometry import nice_factor
-    from ._plot_reproduce import (
-        plot_eigenvalues,
-        plot_inputs,
-        plot_outputs,
-        plot_snapshots,
-        plot_tip_deflections,
-    )
-
-    files = []
-
-    def save(fig, name):
-        fig.savefig(path / name, dpi=110)
-        plt.close(fig)
-        files.append(name)
-
-    t_s, t_end = summary["t_switch_s"], summary["t_final_s"]
-    exps = summary["experiments"].values()
-    quarter = 0.25 * float(np.min(np.asarray(robot.link_length)))
-
-    def factor(key):  # one magnification for all experiments: drawings compare
-        peak = max(max(e[key].values()) for e in exps)
-        return nice_factor(quarter / peak) if peak > 0 else 1.0
-
-    k_during = factor("peak_tip_deflection_m")
-    k_after = factor("peak_tip_deflection_after_switch_m")
-    during = np.linspace(0.0, t_s, 6)
-    after = np.array([t for t in (t_s, t_s + 0.5, t_s + 1.0, t_s + 2.0, t_s + 3.0, t_s + 5.0)
-                      if t <= t_end])
-    for name, traj in tqdm(trajs.items(), desc="figures", unit="run", disable=not progress):
-        title = f"{name}: {EXPERIMENT_TITLES[name]}"
-        save(plot_outputs(traj, title=title), f"{name}_outputs.png")
-        save(plot_inputs(traj, n_links=robot.n_links, title=title), f"{name}_inputs.png")
-        save(plot_tip_deflections(traj, threshold=TIP_THRESHOLD, title=title),
-             f"{name}_tip_deflections.png")
-        fig = plt.figure(figsize=(12.0, 5.6), layout="constrained")
-        left, right = fig.subplots(1, 2)
-        plot_snapshots(robot, traj, during, magnification=k_during, ax=left,
-                       title=f"along the maneuver, 0 - {t_s:g} s")
-        plot_snapshots(robot, traj, after, magnification=k_after, ax=right, path=False,
-                       title=f"at the target, {after[0]:g} - {after[-1]:g} s")
-        fig.suptitle(title)
-        save(fig, f"{name}_snapshots.png")
-    save(plot_tip_deflections(trajs, threshold=TIP_THRESHOLD,
-                              title="tip deflection, all experiments"),
-         "tip_deflection_comparison.png")
-    save(plot_tip_deflections(trajs, log=True, threshold=TIP_THRESHOLD,
-                              title="|tip deflection|, all experiments (log scale)"),
-         "tip_deflection_comparison_log.png")
-    save(plot_eigenvalues(summary["eigenvalues"],
-                          title=f"closed-loop eigenvalues at the target, {robot.label}"),
-         "eigenvalues.png")
-    return files
-
-
-def reproduce(
-    out_dir="reproduction",
-    *,
-    printed_stiffness: bool = False,
-    t_final: float = 20.0,
-    n_save: int = 401,
-    progress: bool = True,
-) -> dict:
-    """Run the paper's five experiments and write figures and summaries to ``out_dir``.
-
-    The experiments (see :data:`EXPERIMENTS`) run on ``Robot.paper()`` (calibrated
-    EI = 60 N m²) or, with ``printed_stiffness``, ``Robot.paper_printed()`` (EI = 120),
-    with ``Maneuver.paper()`` and the paper's gains, switching at 5 s. Written into
-    ``out_dir`` (created if needed):
-
-    - ``<experiment>_outputs.png``, ``_inputs.png``, ``_tip_deflections.png``,
-      ``_snapshots.png`` (deformed robot, deflections magnified, factor labelled);
-    - ``tip_deflection_comparison.png`` (and ``_log.png``), ``eigenvalues.png``;
-    - ``summary.json`` and ``summary.md``: per experiment the max ``|y - y_ref|`` per
-      output before and after the switch, peak tip deflections, the times after which
-      tip deflections stay below 1 mm and outputs within 1 mm / 0.1° of the target
-      (``null`` / "never" when not within ``t_final``), peak ``|u|`` per actuator and
-      the solver status; the closed-loop eigenvalues of both LQR designs; the robot.
-
-    Args:
-        out_dir: output folder.
-        printed_stiffness: use the paper's printed EI = 120 N m² instead of the
-            calibrated 60.
-        t_final: simulated horizon, s (> 5).
-        n_save: save points over ``[0, t_final]``.
-        progress: show progress (tqdm) with the time of each experiment.
-
-    Returns:
-        The summary (the content of ``summary.json``).
-
-    Raises:
-        ValueError: ``out_dir`` not writable, ``t_final`` <= 5 s, bad ``n_save``
-            (before any simulation).
-    """
-    start = time.perf_counter()
-    _check_run_args(t_final, n_save)
-    path = _check_out_dir(out_dir)
-    robot = Robot.paper_printed() if printed_stiffness else Robot.paper()
-    maneuver = Maneuver.paper()
-    trajs, seconds = run_experiments(robot, maneuver, t_final=t_final, n_save=n_save,
-                                     progress=progress)
-    summary = summarize(robot, maneuver, trajs, seconds, t_final=t_final, n_save=n_save)
-    t_fig = time.perf_counter()
-    summary["figures"] = _write_figures(path, robot, trajs, summary, progress)
-    summary["figure_time_s"] = time.perf_counter() - t_fig
-    summary["wall_time_s"] = time.perf_counter() - start
-    with open(path / "summary.json", "w") as fh:
-        json.dump(summary, fh, indent=2)
-        fh.write("\n")
-    (path / "summary.md").write_text(_markdown(summary))
-    return summary
-

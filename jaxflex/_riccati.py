@@ -55,8 +55,6 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
-__all__ = ["LQRResult", "care", "lqr", "lyapunov"]
-
 # Newton iterations for the sign function: at most this many (it typically needs
 # 10-25 with determinant scaling).
 _SIGN_MAXITER = 100

@@ -16,8 +16,6 @@ import numpy as np
 from ._checks import _show, check_finite, check_positive, is_concrete
 from ._custom_types import Array, Float
 
-__all__ = ["Actuator", "Robot"]
-
 _KINDS = ("point", "patch")
 
 

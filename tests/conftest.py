@@ -1,12 +1,15 @@
-"""Test configuration: float64 everywhere, single-threaded small-matrix LAPACK."""
+"""Test configuration: the numerics the anchors set (float64, strict dtype promotion)
+and :func:`jaxflex.configure`'s settings, the ones the ``jaxflex`` command runs with
+(persistent compilation cache, XLA:CPU flags, single-threaded LAPACK, equinox's NaN
+error mode)."""
 
-import os
+import jax
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import jax  # noqa: E402
+import jaxflex
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+jaxflex.configure()
 
 # Test modules that share compiled programs run on the same pytest-xdist worker (the
 # README's test command runs two): tests/test_tuning.py tunes the closed-loop problem

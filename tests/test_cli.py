@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from jaxflex._cli import finite_float, int_in_range, main, seed
+from jaxflex.cli import finite_float, int_in_range, main, seed
 
 REFUSED = [
     # (argv, the flag the message must name)
@@ -110,3 +110,12 @@ def test_tune_refuses_a_bad_value_at_once_naming_the_flag(argv, named, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1, err
     assert err.startswith(f"jaxflex tune: error: {named}: expected "), err
+
+
+def test_cli_stabilizers_are_the_library_s():
+    """The subcommands' ``--stabilizer`` choices, spelled out so that parsing needs no
+    JAX, are :data:`jaxflex.STABILIZERS`."""
+    import jaxflex as jf
+    from jaxflex.cli import STABILIZERS
+
+    assert STABILIZERS == jf.STABILIZERS

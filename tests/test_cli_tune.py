@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import tuning as tn
-from jaxflex._cli import main
+from jaxflex.cli import main
 
 TUNE = ["tune", "--t-final", "6", "--t-switch", "3", "--n-save", "11", "--holdout", "2",
         "--checkpoint-every", "1", "--quiet"]

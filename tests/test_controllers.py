@@ -367,7 +367,7 @@ def test_each_law_returns_the_plant_acceleration_of_its_inputs(robot, maneuver, 
     # solved for u; the LQR law solves one column). Check zdd against the public
     # forward dynamics M^-1 (E u - h - K q), which solves the plant its own way, and u
     # against control(), in both phases at a generic state.
-    from jaxflex._controllers import solve_plant
+    from jaxflex._plant import solve_plant
 
     ctrl = jf.paper_controller(robot, stabilizer)
     prepared = eqx.filter_jit(lambda c: c.prepare(robot, maneuver))(ctrl)

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 import jaxflex as jf
-from jaxflex._cli import main as cli_main
+from jaxflex.cli import main as cli_main
 from jaxflex._metrics import SETTLE_TIP, Metrics, trajectory_metrics
 from jaxflex._montecarlo import (
     AbstractScatter,
@@ -308,7 +308,7 @@ def test_another_seed_reuses_the_compiled_program(result):
 def test_plots(result):
     from matplotlib.figure import Figure
 
-    from jaxflex._plot_montecarlo import (
+    from jaxflex.plot._montecarlo import (
         plot_metric_histograms,
         plot_metric_scatter,
         plot_tip_envelope,
@@ -332,9 +332,8 @@ def test_save_npz(result, tmp_path):
 
 
 def test_cli(result, tmp_path, monkeypatch, capsys):
-    from jaxflex import _cli_montecarlo, _montecarlo
+    from jaxflex import _montecarlo
 
-    assert _cli_montecarlo._STABILIZERS == jf.STABILIZERS
     # user mistakes: one line, exit status 2, nothing compiled
     assert cli_main(["montecarlo", "--n", "0"]) == 2
     assert capsys.readouterr().err.count("\n") == 1

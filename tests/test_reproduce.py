@@ -23,16 +23,16 @@ from helpers import (
 )
 
 import jaxflex as jf
-from jaxflex import _cli
+from jaxflex import cli as _cli
 from jaxflex._reproduce import (
     EXPERIMENTS,
     _lqr_designs,
     _paper_gains,
     _PaperExperiments,
     _settle_time,
-    reproduce,
     run_experiments,
 )
+from jaxflex.plot._reproduce import reproduce
 
 T_FINAL = 8.0
 N_SAVE = 161
@@ -186,7 +186,7 @@ def test_experiment_controller_is_the_paper_controller():
 
     @jax.jit
     def both(t, phase, z, zd, xs):
-        from jaxflex._controllers import solve_plant
+        from jaxflex._plant import solve_plant
 
         plant = solve_plant(robot, z, zd)
         mine, lib = [], []

@@ -207,16 +207,17 @@ def test_trajectory_metrics_rejects_bad_input(setup, switched):
 
 
 def test_import_sets_the_xla_settings_unless_told_otherwise():
-    """``import jaxflex`` adds its XLA:CPU flag and picks the forward programs' compiler
-    options for a jaxlib it knows them in; a user's own setting of a flag wins, and
-    JAXFLEX_XLA_FLAGS=0 leaves everything at XLA's defaults."""
+    """``jaxflex.configure()`` adds jaxflex's XLA:CPU flag, and ``import jaxflex`` picks the
+    forward programs' compiler options for a jaxlib it knows them in; a user's own
+    setting of a flag wins, and JAXFLEX_XLA_FLAGS=0 leaves everything at XLA's
+    defaults."""
     import os
     import subprocess
     import sys
 
     from jaxflex import _xla
 
-    probe = ("import os, jaxflex; from jaxflex import _xla; "
+    probe = ("import os, jaxflex; jaxflex.configure(); from jaxflex import _xla; "
              "print(os.environ.get('XLA_FLAGS', '<unset>'), '|', _xla.FORWARD_COMPILER_OPTIONS)")
 
     def after_import(**env):

@@ -13,9 +13,8 @@ import math
 import sys
 from pathlib import Path
 
-from ._cli import finite_float, int_in_range, seed
+from ._main import STABILIZERS, finite_float, int_in_range, seed
 
-_STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
 
 # Bounds of the options (jaxflex.monte_carlo checks n and n_save against the same
 # limits, and n * n_save against the memory available, before compiling).
@@ -40,7 +39,7 @@ def add_parser(subparsers):
     )
     parser.add_argument("--n", type=int_in_range(1, MAX_N), required=True,
                         help="number of samples (required)")
-    parser.add_argument("--stabilizer", default="composite", choices=_STABILIZERS,
+    parser.add_argument("--stabilizer", default="composite", choices=STABILIZERS,
                         help="stabilizer switched in after the inverse controller "
                              "(default: composite)")
     parser.add_argument("--t-switch", type=finite_float(0, MAX_T), default=5.0,
@@ -78,9 +77,9 @@ def add_parser(subparsers):
 
 
 def _check(args):
-    from ._cli import UsageError
+    from ._main import UsageError
 
-    # Every value is range-checked by its argparse type (jaxflex._cli); what is left
+    # Every value is range-checked by its argparse type (jaxflex/cli/_main.py); what is left
     # here relates options to each other or to the machine.
     if args.stabilizer not in ("none", "composite_only") and not (
         math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
@@ -102,7 +101,7 @@ def run(args) -> int:
     out = _check(args)
     import jaxflex as jf
 
-    from ._montecarlo import monte_carlo, save_npz
+    from .._montecarlo import monte_carlo, save_npz
 
     robot = jf.Robot.paper()
     if args.gains is not None:
@@ -130,7 +129,7 @@ def run(args) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
     written = ["results.npz", "summary.json"]
     if not args.no_plots:
-        from ._plot_montecarlo import (
+        from ..plot._montecarlo import (
             plot_metric_histograms,
             plot_metric_scatter,
             plot_tip_envelope,

@@ -1,10 +1,12 @@
 """The ``jaxflex`` command line: ``reproduce``, ``montecarlo``, ``tune``, ``animate``.
 
 Each subcommand lives in its own private module exposing ``add_parser(subparsers)``
-and ``run(args) -> int``; this file dispatches and holds the argparse ``type=``
-factories every subcommand uses (:func:`int_in_range`, :data:`seed`,
+and ``run(args) -> int``; this file dispatches, calls :func:`jaxflex.configure` before
+a subcommand runs (the persistent compilation cache, the XLA:CPU flags, single-threaded
+LAPACK and equinox's NaN error mode, which keeps the compiled programs cacheable), and
+holds the argparse ``type=`` factories every subcommand uses (:func:`int_in_range`, :data:`seed`,
 :func:`finite_float`), so that a bad value is refused while the command line is
-parsed, before JAX is imported or anything compiles, in one format:
+parsed, before anything compiles, in one format:
 ``jaxflex CMD: error: --flag VALUE: expected ...``. A user mistake (bad option value,
 unwritable folder, unknown stabilizer) prints that one line and exits 2; it never
 shows a traceback.
@@ -18,12 +20,19 @@ import math
 import re
 import sys
 
+# ``tune``'s command lives beside the tuner; the others in this subpackage.
 _COMMANDS = {
-    "reproduce": "jaxflex._cli_reproduce",
-    "montecarlo": "jaxflex._cli_montecarlo",
+    "reproduce": "jaxflex.cli._reproduce",
+    "montecarlo": "jaxflex.cli._montecarlo",
     "tune": "jaxflex._cli_tune",
-    "animate": "jaxflex._cli_animate",
+    "animate": "jaxflex.cli._animate",
 }
+
+
+#: The stabilizers the subcommands offer: :data:`jaxflex.STABILIZERS`, spelled out so
+#: that ``--help`` and a refused value need no JAX import (tests/test_cli.py checks that
+#: the two agree).
+STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
 
 
 class UsageError(Exception):
@@ -121,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as stop:  # a refused value (2, one line printed) or --help (0)
         return stop.code if isinstance(stop.code, int) else 2
+    import jaxflex
+
+    jaxflex.configure()
     try:
         return int(args.run(args) or 0)
     except (UsageError, ValueError) as err:

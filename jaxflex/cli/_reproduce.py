@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._cli import finite_float, int_in_range
+from ._main import finite_float, int_in_range
 
 MAX_T = 1e6  # s, simulated horizon
 #: Save points per experiment: five experiments of this many states are kept and plotted.
@@ -58,7 +58,7 @@ def run(args) -> int:
     from ._reproduce import reproduce
 
     # reproduce() checks the folder and the options before compiling anything; a
-    # mistake there is a ValueError, which jaxflex._cli.main prints as one line.
+    # mistake there is a ValueError, which jaxflex.cli.main prints as one line.
     summary = reproduce(
         args.out,
         printed_stiffness=args.printed_stiffness,

@@ -13,10 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from ._metrics import metric_names
-from ._montecarlo import MonteCarloResult, perturbations
-
-__all__ = ["plot_metric_histograms", "plot_tip_envelope", "plot_metric_scatter"]
+from .._metrics import metric_names
+from .._montecarlo import MonteCarloResult, perturbations
 
 _UNITS = {
     "max_tracking_error": "m | rad",

@@ -9,8 +9,6 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["plot_holdout_histograms", "plot_loss_history", "plot_maneuver_comparison"]
-
 _TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
 
 

@@ -7,9 +7,8 @@ import math
 import sys
 import time
 
-from ._cli import finite_float, int_in_range
+from ._main import STABILIZERS, finite_float, int_in_range
 
-_STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
 _VIEWS = ("both", "maneuver", "robot")
 
 # Bounds of the options, checked while parsing, before anything is simulated.
@@ -36,7 +35,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
-        "--stabilizer", default="composite", choices=_STABILIZERS,
+        "--stabilizer", default="composite", choices=STABILIZERS,
         help="stabilizer: 'none' (inverse control alone), 'composite' (composite LQR from "
         "--t-switch on), 'composite_only' (composite LQR from t = 0), 'decoupled' "
         "(flexible-mode LQR from --t-switch on), 'velocity' (velocity feedback from "
@@ -76,9 +75,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _check(args) -> None:
-    from ._cli import UsageError
+    from ._main import UsageError
 
-    # Every value is range-checked by its argparse type (jaxflex._cli); what is left
+    # Every value is range-checked by its argparse type (jaxflex/cli/_main.py); what is left
     # here relates options to each other or to the machine.
     if args.stabilizer not in ("none", "composite_only") and not (
         math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
@@ -93,7 +92,7 @@ def _check(args) -> None:
             f"{round(height * args.dpi)} pixels; expected at most "
             f"{MAX_FRAME_PIXELS / 1e6:g} megapixels per frame"
         )
-    from ._animate import _check_path
+    from ..plot._animate import _check_path
 
     try:
         _check_path(args.out)
@@ -110,7 +109,7 @@ def run(args) -> int:
 
     import jaxflex as jf
 
-    from ._animate import animate
+    from ..plot._animate import animate
 
     robot = jf.Robot.paper_printed() if args.printed_stiffness else jf.Robot.paper()
     controller = jf.paper_controller(robot, args.stabilizer, t_switch=args.t_switch)

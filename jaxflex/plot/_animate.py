@@ -6,7 +6,7 @@
 (ffmpeg, if installed). :func:`draw_robot` draws one configuration into an axes;
 :func:`robot_geometry` gives the drawn points themselves.
 
-Drawing convention: ``jaxflex/_geometry.py`` (shared with the snapshot figure):
+Drawing convention: ``jaxflex/plot/_geometry.py`` (shared with the snapshot figure):
 links are rigid chords plus their deflections magnified ``k`` times, chained root
 to drawn tip; the factor is written on the drawing ("deflection ×k").
 
@@ -29,8 +29,6 @@ import numpy as np
 from ._geometry import check_z as _check_z
 from ._geometry import nice_factor as _nice_factor
 from ._geometry import robot_geometry
-
-__all__ = ["VIEWS", "animate", "draw_robot", "robot_geometry"]
 
 #: Layouts of :func:`animate`: the whole maneuver in the inertial frame, a close-up
 #: that travels with the platform centre, or both side by side.

@@ -1,6 +1,8 @@
-"""Figures of simulated maneuvers: outputs, inputs, tip deflections, snapshots, eigenvalues.
+"""Figures of simulated maneuvers (outputs, inputs, tip deflections, snapshots,
+eigenvalues) and :func:`jaxflex.reproduce`, which writes the paper's figures and
+summaries to a folder.
 
-Every function takes results (a :class:`~jaxflex.Trajectory`, a robot, a dict of
+Every ``plot_*`` function takes results (a :class:`~jaxflex.Trajectory`, a robot, a dict of
 eigenvalues) and returns a :class:`matplotlib.figure.Figure`; none calls
 ``plt.show()``. Figures are created with ``matplotlib.pyplot`` so they display in
 notebooks and interactive sessions; close them with ``plt.close(fig)`` when drawing
@@ -15,20 +17,27 @@ This module imports the library; the library never imports it.
 
 from __future__ import annotations
 
+import json
 import math
+import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
-__all__ = [
-    "input_names",
-    "output_names",
-    "plot_eigenvalues",
-    "plot_inputs",
-    "plot_outputs",
-    "plot_snapshots",
-    "plot_tip_deflections",
-]
+from .._maneuver import Maneuver
+from .._metrics import input_names
+from .._reproduce import (
+    EXPERIMENT_TITLES,
+    TIP_THRESHOLD,
+    _check_out_dir,
+    _check_run_args,
+    _markdown,
+    run_experiments,
+    summarize,
+)
+from .._robot import Robot
+from ._geometry import nice_factor
 
 _DEG = 180.0 / math.pi
 
@@ -37,20 +46,6 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def output_names(n_links: int) -> list[str]:
-    """Names of the outputs ``y = (x0, y0, th_0, th_1 .. th_N)``."""
-    return ["x0", "y0"] + [f"th_{i}" for i in range(n_links + 1)]
-
-
-def input_names(n_links: int, n_actuators: int) -> list[str]:
-    """Names of the inputs ``u = (Fx, Fy, T1, T2 .. T_{N+1}, u1 .. us)``."""
-    return (
-        ["Fx", "Fy"]
-        + [f"T{i}" for i in range(1, n_links + 2)]
-        + [f"u{k}" for k in range(1, n_actuators + 1)]
-    )
 
 
 def _output_label(k: int) -> tuple[str, str, float]:
@@ -267,7 +262,7 @@ def plot_snapshots(
     """
     from matplotlib.patches import Polygon
 
-    from ._geometry import nice_factor, robot_geometry
+    from ._geometry import robot_geometry
 
     _check_traj(traj)
     ts, Z = _np(traj.ts), _np(traj.z)
@@ -361,3 +356,113 @@ def plot_eigenvalues(eigs_dict: Mapping, *, title: str | None = None, figsize=No
     ax.legend(loc="best", fontsize="small")
     ax.set_title(title or "closed-loop eigenvalues")
     return fig
+
+
+def _write_figures(path: Path, robot, trajs, summary, progress=False) -> list[str]:
+    """All figures as PNG files in ``path``; returns the file names."""
+    import matplotlib.pyplot as plt
+    from tqdm.auto import tqdm
+
+    files = []
+
+    def save(fig, name):
+        fig.savefig(path / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+
+    t_s, t_end = summary["t_switch_s"], summary["t_final_s"]
+    exps = summary["experiments"].values()
+    quarter = 0.25 * float(np.min(np.asarray(robot.link_length)))
+
+    def factor(key):  # one magnification for all experiments: drawings compare
+        peak = max(max(e[key].values()) for e in exps)
+        return nice_factor(quarter / peak) if peak > 0 else 1.0
+
+    k_during = factor("peak_tip_deflection_m")
+    k_after = factor("peak_tip_deflection_after_switch_m")
+    during = np.linspace(0.0, t_s, 6)
+    after = np.array([t for t in (t_s, t_s + 0.5, t_s + 1.0, t_s + 2.0, t_s + 3.0, t_s + 5.0)
+                      if t <= t_end])
+    for name, traj in tqdm(trajs.items(), desc="figures", unit="run", disable=not progress):
+        title = f"{name}: {EXPERIMENT_TITLES[name]}"
+        save(plot_outputs(traj, title=title), f"{name}_outputs.png")
+        save(plot_inputs(traj, n_links=robot.n_links, title=title), f"{name}_inputs.png")
+        save(plot_tip_deflections(traj, threshold=TIP_THRESHOLD, title=title),
+             f"{name}_tip_deflections.png")
+        fig = plt.figure(figsize=(12.0, 5.6), layout="constrained")
+        left, right = fig.subplots(1, 2)
+        plot_snapshots(robot, traj, during, magnification=k_during, ax=left,
+                       title=f"along the maneuver, 0 - {t_s:g} s")
+        plot_snapshots(robot, traj, after, magnification=k_after, ax=right, path=False,
+                       title=f"at the target, {after[0]:g} - {after[-1]:g} s")
+        fig.suptitle(title)
+        save(fig, f"{name}_snapshots.png")
+    save(plot_tip_deflections(trajs, threshold=TIP_THRESHOLD,
+                              title="tip deflection, all experiments"),
+         "tip_deflection_comparison.png")
+    save(plot_tip_deflections(trajs, log=True, threshold=TIP_THRESHOLD,
+                              title="|tip deflection|, all experiments (log scale)"),
+         "tip_deflection_comparison_log.png")
+    save(plot_eigenvalues(summary["eigenvalues"],
+                          title=f"closed-loop eigenvalues at the target, {robot.label}"),
+         "eigenvalues.png")
+    return files
+
+
+def reproduce(
+    out_dir="reproduction",
+    *,
+    printed_stiffness: bool = False,
+    t_final: float = 20.0,
+    n_save: int = 401,
+    progress: bool = True,
+) -> dict:
+    """Run the paper's five experiments and write figures and summaries to ``out_dir``.
+
+    The experiments (see ``jaxflex._reproduce.EXPERIMENTS``) run on ``Robot.paper()`` (calibrated
+    EI = 60 N m²) or, with ``printed_stiffness``, ``Robot.paper_printed()`` (EI = 120),
+    with ``Maneuver.paper()`` and the paper's gains, switching at 5 s. Written into
+    ``out_dir`` (created if needed):
+
+    - ``<experiment>_outputs.png``, ``_inputs.png``, ``_tip_deflections.png``,
+      ``_snapshots.png`` (deformed robot, deflections magnified, factor labelled);
+    - ``tip_deflection_comparison.png`` (and ``_log.png``), ``eigenvalues.png``;
+    - ``summary.json`` and ``summary.md``: per experiment the max ``|y - y_ref|`` per
+      output before and after the switch, peak tip deflections, the times after which
+      tip deflections stay below 1 mm and outputs within 1 mm / 0.1° of the target
+      (``null`` / "never" when not within ``t_final``), peak ``|u|`` per actuator and
+      the solver status; the closed-loop eigenvalues of both LQR designs; the robot.
+
+    Args:
+        out_dir: output folder.
+        printed_stiffness: use the paper's printed EI = 120 N m² instead of the
+            calibrated 60.
+        t_final: simulated horizon, s (> 5).
+        n_save: save points over ``[0, t_final]``.
+        progress: show progress (tqdm) with the time of each experiment.
+
+    Returns:
+        The summary (the content of ``summary.json``).
+
+    Raises:
+        ValueError: ``out_dir`` not writable, ``t_final`` <= 5 s, bad ``n_save``
+            (before any simulation).
+    """
+    start = time.perf_counter()
+    _check_run_args(t_final, n_save)
+    path = _check_out_dir(out_dir)
+    robot = Robot.paper_printed() if printed_stiffness else Robot.paper()
+    maneuver = Maneuver.paper()
+    trajs, seconds = run_experiments(robot, maneuver, t_final=t_final, n_save=n_save,
+                                     progress=progress)
+    summary = summarize(robot, maneuver, trajs, seconds, t_final=t_final, n_save=n_save)
+    t_fig = time.perf_counter()
+    summary["figures"] = _write_figures(path, robot, trajs, summary, progress)
+    summary["figure_time_s"] = time.perf_counter() - t_fig
+    summary["wall_time_s"] = time.perf_counter() - start
+    with open(path / "summary.json", "w") as fh:
+        json.dump(summary, fh, indent=2)
+        fh.write("\n")
+    (path / "summary.md").write_text(_markdown(summary))
+    return summary
+

@@ -69,7 +69,7 @@ def robot_geometry(robot, z, magnification: float = 1.0, points: int = POINTS_PE
         ValueError: ``z`` of the wrong shape, ``magnification`` negative or not finite,
             ``points`` < 2.
     """
-    from ._modes import mode_shape
+    from .._modes import mode_shape
 
     Z = check_z(robot, z)
     if not (np.isfinite(magnification) and magnification >= 0):
