@@ -59,7 +59,9 @@ def main(argv=None):
     bench_throughput.apply_cache_option(args)
     args.solvers = [s for s in args.solvers.split(",") if s]
     bench_throughput.SOLVERS.update(SOLVERS)
-    import jaxflex  # noqa: F401
+    import jaxflex
+
+    jaxflex.configure()  # the settings the jaxflex command runs with
 
     info = machine_info()
     print(json.dumps(info), flush=True)

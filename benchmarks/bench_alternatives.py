@@ -3,7 +3,7 @@
 jaxflex batches maneuvers with ``jax.vmap`` of the single-sample ``simulate`` (each
 sample keeps its own adaptive step), under diffrax's default
 ``RecursiveCheckpointAdjoint``, with XLA:CPU's default code generation (plus the
-plain scheduler that ``import jaxflex`` selects). This script measures the
+plain scheduler that ``jaxflex.configure()`` selects). This script measures the
 alternatives against that choice, in one process per section:
 
 1. **diffrax's own loop cost** with an empty right-hand side (fixed-step Tsit5, 1000
@@ -116,8 +116,8 @@ def _one_system(robot, maneuver, controller, B, ts, t_s, t_final, rtol, atol):
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxflex._controllers import closed_loop
     from jaxflex._maneuver import reference
+    from jaxflex._plant import closed_loop
 
     p = robot.p
 
@@ -201,7 +201,7 @@ def section2(args, out):
 _RHS_PROBE = r"""
 import json, time, jax, jax.numpy as jnp
 import jaxflex as jf
-from jaxflex._controllers import closed_loop
+from jaxflex._plant import closed_loop
 robot, man = jf.Robot.paper(), jf.Maneuver.paper()
 ctrl = jf.paper_controller(robot, "composite")
 z0, zd0 = man.initial_state(robot)
@@ -258,7 +258,9 @@ def main():
     args = ap.parse_args()
     args.sizes = [int(s) for s in args.sizes.split(",")]
     os.environ.setdefault("JAXFLEX_COMPILATION_CACHE", "0")
-    import jaxflex  # noqa: F401  (before JAX starts: float64 and jaxflex's XLA flags)
+    import jaxflex  # before JAX starts: float64, then jaxflex's XLA flags
+
+    jaxflex.configure()
 
     out = [machine_info()]
     print(json.dumps(out[0]), flush=True)

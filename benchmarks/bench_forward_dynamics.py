@@ -166,8 +166,8 @@ def section2(args, out):
     import jax.numpy as jnp
 
     import jaxflex as jf
-    from jaxflex._controllers import closed_loop, solve_plant
     from jaxflex._mechanics import _mass_and_bias
+    from jaxflex._plant import closed_loop, solve_plant
 
     robot = jf.Robot.paper()
     maneuver = jf.Maneuver.paper()
@@ -265,7 +265,9 @@ def main(argv=None):
     bench_throughput.apply_cache_option(args)
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
     args.stabilizers = [s for s in args.stabilizers.split(",") if s]
-    import jaxflex  # noqa: F401
+    import jaxflex
+
+    jaxflex.configure()  # the settings the jaxflex command runs with
 
     info = machine_info()
     print(json.dumps(info), flush=True)

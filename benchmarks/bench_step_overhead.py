@@ -1,7 +1,7 @@
 """Where the time of one solver step goes: right-hand side vs diffrax's own bookkeeping.
 
 Unit of work: the paper maneuver's stabilizer phase (paper robot, composite LQR, phase
-1 of ``jaxflex._controllers.closed_loop``), ONE maneuver (B = 1), Tsit5. Each variant
+1 of ``jaxflex._plant.closed_loop``), ONE maneuver (B = 1), Tsit5. Each variant
 is one ``diffrax.diffeqsolve`` compiled ahead of time (compile timed apart) and run
 ``--repeats`` times; reported: run CPU/wall time per accepted step.
 
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     from bench_throughput import Timer, machine_info
 
     import jaxflex as jf
-    from jaxflex._controllers import closed_loop
+    from jaxflex._plant import closed_loop
 
     robot = jf.Robot.paper()
     maneuver = jf.Maneuver.paper()

@@ -139,8 +139,7 @@ class Prepared(AbstractController):
 
     ``Prepared(c, c.prepare(robot, maneuver))`` simulates exactly like ``c``. It lets a
     batch solve its per-sample LQR gains one sample at a time (``jax.lax.map``) and
-    vmap only the simulation: a vmapped LQR makes batched LAPACK calls, which jaxlib
-    0.10 can deadlock on a small CPU (see ``jaxflex/_linalg.py``). ``monte_carlo``,
+    vmap only the simulation (why: the module docstring of ``jaxflex/_linalg.py``). ``monte_carlo``,
     ``simulate_batch`` and the tuner's batches do this; the gains are differentiable
     leaves like any other.
     """

@@ -26,10 +26,9 @@ padding is dropped afterwards), so two compiled programs serve every chunk:
    runs its own slice of the batch, with its own adaptive ``while_loop`` (no
    cross-device reduction at each solver step).
 
-They are apart, and the draw is sequential, because batched LAPACK calls (the
-Riccati solver's, under ``vmap``) can deadlock jaxlib 0.10 on the CPU when two run
-at once, on two devices or within one program (jaxflex/_linalg.py); the simulation
-has none (its small solves are elementwise). Only the metrics, statuses,
+They are apart, and the draw is sequential, for the reason the module docstring of
+``jaxflex/_linalg.py`` gives (the Riccati solver's LAPACK calls must not be batched);
+the simulation has no LAPACK call (its small solves are elementwise). Only the metrics, statuses,
 the sampled inputs and the tip deflections come back to the host.
 
 Stragglers
@@ -589,10 +588,10 @@ def _where(pred, a, b):
 def _make_prepare_fn(static):
     """The jitted per-chunk draw: indices (B,) -> samples and their controller gains.
 
-    It runs on ONE device, apart from the simulation, and one sample at a time: the
-    gains come from the LQR (Riccati solves, LAPACK), and jaxlib's batched LAPACK
-    can deadlock on the CPU (see jaxflex/_linalg.py). The simulation program that
-    follows has no LAPACK call and is the one spread over the devices.
+    It runs on ONE device, apart from the simulation, and one sample at a time
+    (``lax.map``, not ``vmap``): the gains come from the LQR's LAPACK solves, which
+    must not be batched (``jaxflex/_linalg.py``). The simulation program that follows
+    has no LAPACK call and is the one spread over the devices.
     """
 
     def one(index, seed, params):
@@ -615,11 +614,6 @@ def _make_prepare_fn(static):
                                              Status.OK)))
         return drawn, code.astype(jnp.int32), safe, gains
 
-    # lax.map, not vmap: a vmapped LQR makes batched LAPACK calls, and jaxlib runs two
-    # of them at once on a 2-thread pool into a deadlock even on ONE device (seen with
-    # a 1024-sample chunk: two ``trsm`` calls, each waiting in ``ParallelBatchMap`` for
-    # the pool the other holds). One sample at a time, each call has a batch of one.
-    # The LQR is a few ms per sample, against about 0.2 s per simulated sample.
     def draw(indices, seed, params):
         return jax.lax.map(lambda i: one(i, seed, params), indices)
 

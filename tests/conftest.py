@@ -20,10 +20,9 @@ jaxflex.configure()
 _SHARED_GROUP = {"test_tuning": "test_gradients", "test_notebooks": "test_reproduce"}
 
 
-# The groups with the most compile work first (longest first is what keeps the two
-# workers busy to the end; in alphabetical order the heavy notebooks/reproduce group
-# came last and ran alone: 1305 s, one core busy). Seconds per group, measured with
-# --durations in a fresh-cache run; the others follow in file order.
+# The groups with the most compile work start first: longest first keeps both workers
+# busy to the end. The weights are each group's seconds in a fresh-cache run
+# (--durations); the groups not listed follow in file order.
 _GROUP_COST = {"test_montecarlo": 400, "test_reproduce": 330, "test_cli_tune": 300,
                "test_gradients": 250, "test_controllers": 140, "test_simulate": 120,
                "test_cli_end_to_end": 150, "test_explore": 100, "test_mechanics": 40}
