@@ -33,8 +33,9 @@ _OBJECTIVE_HELP = (
     "design's own value, so the untuned design scores the number of its non-zero terms "
     "(4 for composite; 3 for decoupled and velocity feedback, whose tracking is exact) "
     "and each term reads as a ratio to it. The actuator limits (--limits untuned) are "
-    "the untuned design's own peak |u_k| over the whole maneuver; their penalty covers "
-    "the whole horizon, and the result is the best iterate that never exceeded them. "
+    "the untuned design's own peak |u_k| over the whole maneuver, on each maneuver of "
+    "the batch its own; their penalty covers the whole horizon, and the result is the "
+    "best iterate that never exceeded them. "
     "lambda_e is tuned only when some maneuver of the batch starts off its reference "
     "(--batch > 1): on the nominal maneuver tracking is exact and its gradient is zero."
 )
@@ -42,7 +43,7 @@ _OBJECTIVE_HELP = (
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``tune`` on the ``jaxflex`` command's subparsers."""
-    from ._cli import finite_float, int_in_range, seed
+    from .cli._main import finite_float, int_in_range, seed
 
     positive = finite_float(0, low_open=True)
     parser = subparsers.add_parser(
@@ -72,11 +73,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "Monte Carlo samples (jaxflex montecarlo's scatter, seed --seed)")
     parser.add_argument("--seed", type=seed, default=0, metavar="S",
                         help="seed of the Monte Carlo stream the batches come from")
-    parser.add_argument("--fixed-batch", action="store_true",
-                        help="score the first batch at every step (a deterministic loss: "
-                        "allows --optimizer lbfgs with --batch > 1) instead of drawing new "
-                        "maneuvers at each step; the limits (the untuned peaks on the first "
-                        "batch) hold for the untuned design only on that batch")
+    parser.add_argument("--resample", action="store_true",
+                        help="draw new maneuvers at every step (a stochastic gradient) "
+                        "instead of scoring the first batch at every step; the limits are "
+                        "then the largest untuned peaks over the first batch, which the "
+                        "untuned design itself can exceed on later maneuvers")
     parser.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
                         help="adam (normalized gradient, --lr) or lbfgs (optax.lbfgs with "
                         "its zoom line search; for --batch 1, whose loss is deterministic)")
@@ -106,7 +107,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="relative tolerance of the ODE solver (atol = rtol / 100)")
     parser.add_argument("--limits", choices=("untuned", "none"), default="untuned",
                         help="actuator limits of the penalty: the untuned design's own peak "
-                        "|u_k| (the largest over the first batch), or none")
+                        "|u_k| (per maneuver of the batch; with --resample the largest over "
+                        "the first batch), or none")
+    parser.add_argument("--limit-margin", type=finite_float(0), default=0.0, metavar="M",
+                        help="relative back-off of the penalty from the limits: it holds "
+                        "|u_k| to (1 - M) times the limit, while the selection still tests "
+                        "the limits themselves")
     parser.add_argument("--limit-weight", type=positive, default=1e6,
                         metavar="W", help="weight of the limit penalty, 1/s, on the squared "
                         "relative excess (the switch's input jump lasts a few ms)")
@@ -122,8 +128,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return parser
 
 
+def _holdout_weights(weights):
+    """The held-out loss: the objective's scored terms without the limit penalty.
+
+    The training limits are the untuned peaks on the tuner's own maneuvers; a held-out
+    maneuver has others, and the comparison of the designs' peaks is the held-out
+    ``peak_u`` percentiles themselves."""
+    return weights.replace(limit=0.0, u_limit=np.inf, limit_margin=0.0)
+
+
 def _check_args(args) -> Path:
-    from ._cli import UsageError
+    from .cli._main import UsageError
 
     lo, hi = 0.05 * args.t_final, 0.95 * args.t_final
     if not lo < args.t_switch < hi:
@@ -135,12 +150,13 @@ def _check_args(args) -> Path:
         raise UsageError(f"--rtol {args.rtol}: expected 0 < rtol < 1")
     if args.loss_from is not None and not args.loss_from < args.t_final:
         raise UsageError(f"--loss-from {args.loss_from}: expected 0 <= S < --t-final")
-    if args.optimizer == "lbfgs" and args.batch > 1 and not args.fixed_batch:
+    if args.optimizer == "lbfgs" and args.batch > 1 and args.resample:
         raise UsageError(
-            f"--optimizer lbfgs with --batch {args.batch}: a line search needs a "
-            "deterministic loss: --batch 1 or --fixed-batch (otherwise each step draws new "
-            "maneuvers)"
+            f"--optimizer lbfgs with --batch {args.batch} --resample: a line search needs "
+            "a deterministic loss (leave out --resample)"
         )
+    if not args.limit_margin < 1:
+        raise UsageError(f"--limit-margin {args.limit_margin}: expected 0 <= M < 1")
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -210,7 +226,7 @@ def run(args) -> int:
     import jaxflex as jf
     import tuning
 
-    from ._plot_tuning import (
+    from .plot._tuning import (
         plot_holdout_histograms,
         plot_loss_history,
         plot_maneuver_comparison,
@@ -223,14 +239,14 @@ def run(args) -> int:
                                 atol=args.rtol / 100)
     config = tuning.TuneConfig(
         stabilizer=args.stabilizer, options=options, t_switch=args.t_switch,
-        batch_size=args.batch, resample=not args.fixed_batch, seed=args.seed,
+        batch_size=args.batch, resample=args.resample, seed=args.seed,
         learning_rate=args.lr,
         checkpoint_every=args.checkpoint_every, optimizer_name=args.optimizer,
     )
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
           f"the first batch: limits and normalization ...", flush=True)
     tuner = tuning.Tuner(robot, maneuver, config, t_from=t_from, limit_weight=args.limit_weight,
-                         limits=args.limits == "untuned")
+                         limits=args.limits == "untuned", limit_margin=args.limit_margin)
     untuned = tuner.untuned
     frozen_note = {
         g: "not tuned: every maneuver of the batch starts on its reference, where the "
@@ -256,7 +272,7 @@ def run(args) -> int:
         print(f"held-out comparison on {args.holdout} maneuvers (seed {seed}) ...", flush=True)
         ho = tuning.holdout(robot, maneuver, {"untuned": tuner.init_params,
                                               "tuned": result.params},
-                            tuner.weights, options, n=args.holdout, seed=seed,
+                            _holdout_weights(tuner.weights), options, n=args.holdout, seed=seed,
                             scatter=config.scatter, progress=not args.quiet)
         holdout_summary = ho.summary
         holdout_summary["verdict"] = _holdout_verdict(ho.summary)
@@ -271,8 +287,9 @@ def run(args) -> int:
                                       f"maneuvers (seed {seed})")
         fig.savefig(out / "holdout_histograms.png", dpi=120)
 
-    limit_ratio = (peaks_after / np.asarray(tuner.weights.u_limit)).tolist() if np.all(
-        np.isfinite(np.asarray(tuner.weights.u_limit))) else None
+    nominal_limits = np.asarray(tuner.weights.sample_limits(0).u_limit)
+    limit_ratio = (peaks_after / nominal_limits).tolist() if np.all(
+        np.isfinite(nominal_limits)) else None
     tuning.save_tuned(
         out / "tuned.json", result.params,
         paper=tuning.tuned_dict(tuner.init_params),

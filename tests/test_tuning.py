@@ -148,6 +148,8 @@ def test_bad_config_is_refused(kwargs, match):
     (dict(u_limit=0.0), "u_limit"),
     (dict(limit_softness=-0.1), "limit_softness"),
     (dict(t_from=-1.0), "t_from"),
+    (dict(limit_margin=1.0), "limit_margin"),
+    (dict(u_limit=np.ones((2, 3, 4))), "u_limit"),
 ])
 def test_negative_weights_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -192,7 +194,7 @@ def test_random_search_improves_a_quadratic():
 
 
 def test_cli_refuses_bad_options_before_compiling(tmp_path, capsys):
-    from jaxflex._cli import main
+    from jaxflex.cli import main
 
     assert main(["tune", "--stabilizer", "bogus"]) == 2
     assert "--stabilizer" in capsys.readouterr().err
@@ -210,7 +212,7 @@ def test_cli_refuses_bad_options_before_compiling(tmp_path, capsys):
 def test_plots_return_figures():
     from matplotlib.figure import Figure
 
-    from jaxflex._plot_tuning import plot_loss_history, plot_maneuver_comparison
+    from jaxflex.plot._tuning import plot_loss_history, plot_maneuver_comparison
 
     hist = [{"step": k, "loss": 1.0 / k, "tracking": 0.5 / k, "elastic": 0.3 / k,
              "effort": 0.1 / k, "limit": 0.0, "terminal": 0.1 / k, "grad_norm": 1.0,
@@ -251,8 +253,21 @@ def test_default_objective_scores_the_untuned_design_as_its_term_count():
     np.testing.assert_allclose(out["loss"], len(scored) - 1, rtol=1e-12)  # limit scores 0
     raw = tuner.untuned["terms"]
     np.testing.assert_allclose(float(tuner.weights.elastic), 1 / raw["elastic"], rtol=1e-10)
-    # The limits are the untuned design's largest peaks over the evaluation batch.
-    assert np.all(np.asarray(tuner.weights.u_limit) == np.asarray(tuner.untuned["peak_u"]))
+    # On a fixed batch each sample's limits are the untuned design's peaks on it.
+    u_limit = np.asarray(tuner.weights.u_limit)
+    assert u_limit.shape == (BATCH_COMPOSITE, robot.m)
+    assert np.all(u_limit == np.asarray(tuner.untuned["peak_u"]))
+    assert np.all(u_limit[0] == np.asarray(tuner.weights.sample_limits(0).u_limit))
+    # The check over the limits themselves is within FEASIBILITY_TOLERANCE (the stages'
+    # overshoot at the switch); with a margin the penalty charges the untuned design
+    # while the check, which ignores the margin, does not change.
+    assert out["limit_excess"] <= tn.FEASIBILITY_TOLERANCE
+    tuner.weights = tuner.weights.replace(limit_margin=0.2)
+    backed_off = tuner.evaluate(tuner.init_params)
+    assert backed_off["limit"] > 1.0
+    assert backed_off["limit_excess"] == out["limit_excess"]
+    for name in ("tracking", "elastic", "effort", "terminal"):
+        assert backed_off[name] == out[name]
 
 
 def test_normalized_weights_leave_out_exact_terms():
@@ -285,7 +300,7 @@ def test_batches_are_the_monte_carlo_samples():
     ctrl = jf.paper_controller(robot, "composite", 0.1)  # the draw is checked, not the run
     mc = jf.monte_carlo(robot, ctrl, 6, maneuver=maneuver, seed=9, t_final=0.2, chunk=6,
                         distribution=SCATTER, progress=False, save_tips=False, n_save=2)
-    tuner = make_tuner(seed=9, batch_size=3)
+    tuner = make_tuner(seed=9, batch_size=3, resample=True)
     for step in (0, 1, 2):
         batch = tuner.batch(step)
         for j in (1, 2):

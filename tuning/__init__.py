@@ -20,6 +20,7 @@ from ._holdout import summarize_holdout as summarize_holdout
 from ._loss import ACTIVE_FLOOR as ACTIVE_FLOOR
 from ._loss import ADJOINTS as ADJOINTS
 from ._loss import DEFAULT_LIMIT_WEIGHT as DEFAULT_LIMIT_WEIGHT
+from ._loss import FEASIBILITY_TOLERANCE as FEASIBILITY_TOLERANCE
 from ._loss import LIMIT_TOLERANCE as LIMIT_TOLERANCE
 from ._loss import TERMS as TERMS
 from ._loss import LossWeights as LossWeights
@@ -27,6 +28,7 @@ from ._loss import RunningCost as RunningCost
 from ._loss import SimOptions as SimOptions
 from ._loss import active_terms as active_terms
 from ._loss import closed_loop_loss as closed_loop_loss
+from ._loss import limit_excess as limit_excess
 from ._loss import loss_terms as loss_terms
 from ._loss import make_adjoint as make_adjoint
 from ._loss import normalized_weights as normalized_weights

@@ -21,12 +21,12 @@ By default it is the squared hinge ``P(x) = max(x, 0)²``: exactly zero inside t
 limits, continuously differentiable, growing like the squared excess above them. The
 tolerance ``δ = 1e-4`` (:data:`LIMIT_TOLERANCE`) absorbs the error of a measured peak
 used as a limit and most of the overshoot of the Runge-Kutta stages. The term is 0
-only if no evaluation of the right-hand side (some 26,000 per maneuver, denser than
-any save grid) saw an input above its limit plus ``δ``, so the tuner uses
-``limit <= 0`` as its feasibility test: a stage can still overshoot by more than
-``δ`` where an input jumps (the switch), and under a negative weight of the method
-(Tsit5 has some) that leaves a tiny negative term, ~1e-11 s of unweighted penalty,
-where the solution itself stays inside. With a softness ``s > 0`` it is the smooth
+only if no evaluation of the right-hand side (tens of thousands per maneuver, denser
+than any save grid) saw an input above its limit plus ``δ``. The tuner's feasibility
+test is a check integral of the same hinge over the limits themselves (no margin:
+``LossWeights.limit_margin``), read off the gradient (:func:`limit_excess`), against
+:data:`FEASIBILITY_TOLERANCE`: a stage can overshoot by more than ``δ`` where an input
+jumps (the switch), while the solution itself stays inside. With a softness ``s > 0`` it is the smooth
 ``P(x) = (s softplus(x / s))²``, which tends to the hinge as ``s -> 0`` but charges
 ``(0.69 s)²`` at the limit itself.
 
@@ -57,6 +57,7 @@ __all__ = [
     "ACTIVE_FLOOR",
     "ADJOINTS",
     "DEFAULT_LIMIT_WEIGHT",
+    "FEASIBILITY_TOLERANCE",
     "LIMIT_TOLERANCE",
     "LossWeights",
     "RunningCost",
@@ -65,6 +66,7 @@ __all__ = [
     "closed_loop_loss",
     "loss_terms",
     "active_terms",
+    "limit_excess",
     "make_adjoint",
     "normalized_weights",
     "peak_inputs",
@@ -75,6 +77,8 @@ __all__ = [
 
 #: Names of the loss terms, in the order of history.csv.
 TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
+#: The fields of :class:`LossWeights` besides the weights of :data:`TERMS`.
+_SETTINGS = ("u_limit", "limit_softness", "t_from", "limit_margin", "limit_probe")
 
 #: Adjoints the tuner can use (see benchmarks/bench_gradients.py for the measurements).
 ADJOINTS = ("recursive", "direct")
@@ -114,6 +118,18 @@ class LossWeights(eqx.Module):
             (0, 1] of the softplus penalty, in units of the relative excess.
         t_from: the tracking, elastic and effort integrals start at this time, s
             (default 0). The limit penalty always covers the whole horizon.
+        limit_margin: relative back-off of the penalty, in [0, 1): the penalty holds
+            ``|u_k|`` to ``(1 - limit_margin) L_k``, so that a design which sits on
+            the penalty's boundary keeps a margin to the limits themselves (which the
+            feasibility check, :data:`FEASIBILITY_TOLERANCE`, measures). Default 0.
+        limit_probe: weight of the check integral ``∫ Σ_k max(|u_k| / L_k - 1 - δ, 0)²
+            dt`` over the limits themselves (no margin). It is 0 in every objective: the
+            check adds nothing to the loss, and its value is the loss's derivative with
+            respect to this weight, which the tuner reads off the gradient it computes
+            anyway (:func:`limit_excess`).
+
+    ``u_limit`` may also have shape (B, m): one row of limits per sample of a batch
+    (:func:`tuning.batch_loss` pairs row ``i`` with sample ``i``).
 
     A weight of 0 leaves its term out of the loss.
 
@@ -130,6 +146,8 @@ class LossWeights(eqx.Module):
     u_limit: Float[Array, "*m"] = eqx.field(converter=_f64, default=np.inf)
     limit_softness: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
     t_from: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+    limit_margin: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+    limit_probe: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
 
     def __check_init__(self):
         for name in TERMS:
@@ -141,10 +159,10 @@ class LossWeights(eqx.Module):
                     f"LossWeights.{name} = {float(value)!r}; expected a finite weight >= 0 "
                     "(0 leaves the term out)"
                 )
-        if np.ndim(self.u_limit) > 1:
+        if np.ndim(self.u_limit) > 2:
             raise ValueError(
-                f"LossWeights.u_limit has shape {np.shape(self.u_limit)}; expected a scalar "
-                "or one limit per input, shape (m,)"
+                f"LossWeights.u_limit has shape {np.shape(self.u_limit)}; expected a scalar, "
+                "one limit per input, shape (m,), or one row per sample, shape (B, m)"
             )
         if _is_concrete(self.u_limit):
             lim = np.asarray(self.u_limit)
@@ -163,18 +181,29 @@ class LossWeights(eqx.Module):
             t = float(self.t_from)
             if not (np.isfinite(t) and t >= 0):
                 raise ValueError(f"LossWeights.t_from = {t!r} s; expected a time >= 0")
+        if _is_concrete(self.limit_margin):
+            m = float(self.limit_margin)
+            if not (np.isfinite(m) and 0 <= m < 1):
+                raise ValueError(
+                    f"LossWeights.limit_margin = {m!r}; expected a relative back-off in [0, 1)"
+                )
+        if _is_concrete(self.limit_probe) and not np.isfinite(float(self.limit_probe)):
+            raise ValueError(
+                f"LossWeights.limit_probe = {float(self.limit_probe)!r}; expected a finite "
+                "weight (0 in an objective)"
+            )
 
     def check(self, robot: jf.Robot) -> None:
         """Raise ``ValueError`` if ``u_limit`` does not fit ``robot``'s ``m`` inputs."""
-        if np.ndim(self.u_limit) == 1 and np.shape(self.u_limit) != (robot.m,):
+        if np.ndim(self.u_limit) >= 1 and np.shape(self.u_limit)[-1] != robot.m:
             raise ValueError(
-                f"LossWeights.u_limit has shape {np.shape(self.u_limit)}; expected a scalar "
-                f"or ({robot.m},), one limit per input of the robot"
+                f"LossWeights.u_limit has shape {np.shape(self.u_limit)}; expected a scalar, "
+                f"({robot.m},), one limit per input of the robot, or (B, {robot.m})"
             )
 
     def replace(self, **changes) -> LossWeights:
         """A copy with some fields changed (validated), e.g. ``u_limit=peaks``."""
-        fields = {k: getattr(self, k) for k in (*TERMS, "u_limit", "limit_softness", "t_from")}
+        fields = {k: getattr(self, k) for k in (*TERMS, *_SETTINGS)}
         fields.update(changes)
         return LossWeights(**fields)
 
@@ -189,7 +218,15 @@ class LossWeights(eqx.Module):
             "u_limit": np.asarray(self.u_limit).tolist(),
             "limit_softness": float(self.limit_softness),
             "t_from": float(self.t_from),
+            "limit_margin": float(self.limit_margin),
         }
+
+    def sample_limits(self, i: int) -> LossWeights:
+        """The weights of sample ``i`` of a batch: row ``i`` of a (B, m) ``u_limit``
+        (the weights themselves for any other shape)."""
+        if np.ndim(self.u_limit) < 2:
+            return self
+        return self.replace(u_limit=np.asarray(self.u_limit)[i])
 
 
 #: Default weight of the limit penalty, 1/s (see :class:`LossWeights`).
@@ -202,7 +239,8 @@ ACTIVE_FLOOR = 1e-16
 
 
 def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
-                       limit_weight: float = DEFAULT_LIMIT_WEIGHT) -> LossWeights:
+                       limit_weight: float = DEFAULT_LIMIT_WEIGHT,
+                       limit_margin: float = 0.0) -> LossWeights:
     """The default objective: each term divided by the untuned design's own value.
 
     Args:
@@ -213,6 +251,7 @@ def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
         t_from: start of the scored window, s.
         limit_weight: weight of the limit penalty, 1/s (not normalized: the untuned
             design, held to its own peaks, pays 0).
+        limit_margin: the penalty's back-off from the limits (:class:`LossWeights`).
 
     Returns:
         :class:`LossWeights` with ``w_x = 1 / untuned_x`` for every term above
@@ -231,7 +270,8 @@ def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
                 "untuned design fail to simulate?)"
             )
         weights[name] = 1.0 / value if value > ACTIVE_FLOOR else 0.0
-    return LossWeights(**weights, limit=limit_weight, u_limit=u_limit, t_from=t_from)
+    return LossWeights(**weights, limit=limit_weight, u_limit=u_limit, t_from=t_from,
+                       limit_margin=limit_margin)
 
 
 def active_terms(weights: LossWeights) -> tuple[str, ...]:
@@ -283,22 +323,25 @@ class RunningCost(eqx.Module):
     k1: Float[Array, " nq"]
     p: int = eqx.field(static=True)
 
-    def rates(self, z, zd, u, y_ref) -> Float[Array, " 4"]:
-        """The unweighted integrands (tracking, elastic, effort, limit) at one instant."""
+    def rates(self, z, zd, u, y_ref) -> Float[Array, " 5"]:
+        """The unweighted integrands at one instant: tracking, elastic, effort, limit
+        (with the margin) and the check (without it)."""
         q = z[self.p :]
         e = z[: self.p] - y_ref
+        w = self.weights
         return jnp.stack([
             jnp.sum(e**2),
             0.5 * jnp.sum(self.k1 * q**2),
             jnp.sum(u**2),
-            _limit_penalty(u, self.weights.u_limit, self.weights.limit_softness),
+            _limit_penalty(u, w.u_limit * (1.0 - w.limit_margin), w.limit_softness),
+            _limit_penalty(u, w.u_limit, 0.0),
         ])
 
     def __call__(self, t, z, zd, u, y_ref):
         w = self.weights
         r = self.rates(z, zd, u, y_ref)
         scored = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2]
-        return jnp.where(t >= w.t_from, scored, 0.0) + w.limit * r[3]
+        return jnp.where(t >= w.t_from, scored, 0.0) + w.limit * r[3] + w.limit_probe * r[4]
 
 
 def running_cost(weights: LossWeights, robot: jf.Robot) -> RunningCost:
@@ -438,6 +481,23 @@ def closed_loop_loss(params, robot: jf.Robot, maneuver: jf.Maneuver, weights: Lo
 def terms_from_weight_gradient(weights: LossWeights, grad_weights: LossWeights) -> dict:
     """The weighted loss terms ``w_x ∂L/∂w_x`` (each term is linear in its weight)."""
     return {name: getattr(weights, name) * getattr(grad_weights, name) for name in TERMS}
+
+
+#: Largest check integral (:func:`limit_excess`, s) of a design that keeps its inputs
+#: within the limits. The check runs at every stage of every Runge-Kutta step, and
+#: where an input jumps (the switch) a stage can overshoot the solution by more than
+#: :data:`LIMIT_TOLERANCE`: measured on perturbed samples, the untuned design (whose
+#: peaks are the limits) pays up to ~1e-13 s. 1e-12 s is, e.g., a relative excess of
+#: 1e-4 over the tolerance held for 0.1 ms.
+FEASIBILITY_TOLERANCE = 1e-12
+
+
+def limit_excess(grad_weights: LossWeights) -> Array:
+    """The check integral ``∫ Σ_k max(|u_k| / L_k - 1 - δ, 0)² dt`` (s; batch mean) over
+    the limits themselves, read off the loss's gradient with respect to
+    ``LossWeights.limit_probe``. A design is within its limits when it is at most
+    :data:`FEASIBILITY_TOLERANCE`."""
+    return grad_weights.limit_probe
 
 
 def loss_terms(params, robot, maneuver, weights: LossWeights, stabilizer: str,

@@ -16,10 +16,17 @@ NaN) is skipped: the parameters and optimizer state stay as they were, the count
 up and a log line says so.
 
 The result of a run is the last iterate whose scored runs kept every input within
-its limits (limit term 0, see :mod:`tuning._loss`; under a soft penalty, every
-iterate); with a deterministic loss
+its limits (check integral at most :data:`tuning.FEASIBILITY_TOLERANCE`, see
+:mod:`tuning._loss`; under a soft penalty, every iterate); with a deterministic loss
 (a batch of 1, or a fixed batch: ``TuneConfig.resample=False``) it is the lowest-loss
 such iterate.
+
+The default objective's limits are the untuned design's own peaks. On a fixed batch
+they are per sample: each maneuver of the batch holds the tuned design to the untuned
+design's peaks on THAT maneuver (a (B, m) ``LossWeights.u_limit``), which is the
+maneuver-by-maneuver version of "no peak above the untuned design's". A resampled
+batch cannot know the untuned peaks of the maneuvers it has not drawn yet: its limits
+are the largest untuned peaks over the first batch.
 
 Note on parameter uncertainty: jaxflex's controllers are computed from the robot
 being simulated, so a perturbed sample perturbs the plant and the controller's model
@@ -52,10 +59,12 @@ from ._checkpoint import load_checkpoint, save_checkpoint
 from ._holdout import check_seed, draw_samples
 from ._loss import (
     DEFAULT_LIMIT_WEIGHT,
+    FEASIBILITY_TOLERANCE,
     TERMS,
     LossWeights,
     SimOptions,
     closed_loop_loss,
+    limit_excess,
     normalized_weights,
     peak_inputs,
     terms_from_weight_gradient,
@@ -65,8 +74,8 @@ from ._params import TunableParams, check_stabilizer
 logger = logging.getLogger("tuning")
 
 #: Columns of the history (history.csv), in order.
-HISTORY_COLUMNS = ("step", "loss", "loss_nominal", *TERMS, "feasible", "grad_norm", "t_switch",
-                   "n_failed", "skipped", "time_s")
+HISTORY_COLUMNS = ("step", "loss", "loss_nominal", *TERMS, "limit_excess", "feasible",
+                   "grad_norm", "t_switch", "n_failed", "skipped", "time_s")
 
 
 def draw_batch(robot: jf.Robot, maneuver: jf.Maneuver, size: int, *, seed: int = 0,
@@ -131,9 +140,10 @@ def batch_loss(params_and_weights, batch: jf.Sample, options: SimOptions):
         and ``status`` (B,).
     """
     params, weights = params_and_weights
+    per_sample = jnp.ndim(weights.u_limit) == 2
 
-    def one(sample, prepared=None):
-        return closed_loop_loss(params, sample.robot, sample.maneuver, weights,
+    def one(sample, prepared=None, w=weights):
+        return closed_loop_loss(params, sample.robot, sample.maneuver, w,
                                 params.stabilizer, options, prepared)
 
     def gains(sample):
@@ -143,12 +153,18 @@ def batch_loss(params_and_weights, batch: jf.Sample, options: SimOptions):
         # One sample (the nominal maneuver): no vmap. A vmapped adaptive solve carries
         # a batch axis through every while-loop iteration (masking, selects), which
         # costs about 2.5x the unbatched solve in the reverse pass.
+        w = eqx.tree_at(lambda w: w.u_limit, weights, weights.u_limit[0]) if per_sample \
+            else weights
         losses, terms = jax.tree.map(lambda x: x[None],
-                                     one(jax.tree.map(lambda x: x[0], batch)))
+                                     one(jax.tree.map(lambda x: x[0], batch), None, w))
     else:
         # The LQR gains one sample at a time, then the vmapped simulations (a vmapped
-        # LQR makes batched LAPACK calls: jaxflex/_linalg.py).
-        losses, terms = jax.vmap(one)(batch, jax.lax.map(gains, batch))
+        # LQR makes batched LAPACK calls: jaxflex/_linalg.py). Per-sample limits
+        # (a (B, m) u_limit) travel with their samples.
+        w_axes = eqx.tree_at(lambda w: w.u_limit, jax.tree.map(lambda _: None, weights),
+                             0 if per_sample else None, is_leaf=lambda x: x is None)
+        losses, terms = jax.vmap(one, in_axes=(0, 0, w_axes))(
+            batch, jax.lax.map(gains, batch), weights)
     aux = {"losses": losses, "peak_u": terms["peak_u"], "status": terms["status"]}
     return jnp.mean(losses), aux
 
@@ -250,10 +266,11 @@ class TuneConfig:
             ``jax.vmap``-s the simulations.
         scatter: the perturbation model of samples 1..B-1, the one
             :func:`jaxflex.monte_carlo` uses (default ``jaxflex.Scatter()``).
-        resample: draw a new batch at every step (default; stochastic gradient over
-            the Monte Carlo stream), or use the evaluation batch (step 0's) at every
-            step: a fixed, deterministic batch loss (sample average approximation),
-            which a line search (L-BFGS) and the best-iterate selection need.
+        resample: draw a new batch at every step (a stochastic gradient over the
+            Monte Carlo stream), or (default) use the evaluation batch (step 0's) at
+            every step: a fixed, deterministic batch loss (sample average
+            approximation), which a line search (L-BFGS), the best-iterate selection
+            and the per-sample limits of the default objective need.
         seed: seed of the Monte Carlo stream the batches are drawn from.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
             the log-gains (0.05 = about 5% per step).
@@ -272,7 +289,7 @@ class TuneConfig:
     t_bounds: tuple[float, float] | None = None
     batch_size: int = 1
     scatter: jf.Scatter | None = None
-    resample: bool = True
+    resample: bool = False
     seed: int = 0
     learning_rate: float = 0.05
     switch_lr_scale: float = 0.1
@@ -372,6 +389,8 @@ class Tuner:
             ``weights=None``.
         limits: whether the default objective holds the inputs to the untuned
             design's peaks (else no limit). Only with ``weights=None``.
+        limit_margin: the default objective's back-off from the limits
+            (``LossWeights.limit_margin``; default 0). Only with ``weights=None``.
         line_search: whether ``optimizer`` is a line-search method whose ``update``
             takes ``value``, ``grad`` and ``value_fn`` (``optax.lbfgs``); default: when
             ``config.optimizer_name == "lbfgs"``.
@@ -385,7 +404,8 @@ class Tuner:
                  *, weights: LossWeights | None = None,
                  optimizer: optax.GradientTransformation | None = None, init=None,
                  t_from: float | None = None, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                 limits: bool = True, line_search: bool | None = None):
+                 limits: bool = True, limit_margin: float = 0.0,
+                 line_search: bool | None = None):
         if not isinstance(robot, jf.Robot):
             raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
         if not isinstance(maneuver, jf.Maneuver):
@@ -441,7 +461,7 @@ class Tuner:
         self.untuned = None  # the untuned design's peaks and terms (default objective)
         if weights is None:
             weights = self.default_weights(t_from=t_from, limit_weight=limit_weight,
-                                           limits=limits)
+                                           limits=limits, limit_margin=limit_margin)
         self.weights = weights
         self.reset()
 
@@ -465,14 +485,14 @@ class Tuner:
                           first_index=step * (b - 1), scatter=self.config.scatter)
 
     def default_weights(self, *, t_from: float, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                        limits: bool = True) -> LossWeights:
+                        limits: bool = True, limit_margin: float = 0.0) -> LossWeights:
         """The default objective (:func:`tuning.normalized_weights`) of this problem.
 
         It simulates the untuned design (``init``) on every sample of
         :meth:`evaluation_batch`: its peak inputs (:func:`tuning.peak_inputs`) give the
-        limits (the largest over the samples), and its terms over ``[t_from,
-        t_final]`` the normalization. The untuned design's loss on that batch is then
-        the number of scored terms (its limit term is 0). Stored in ``self.untuned``.
+        limits (per sample on a fixed batch, else the largest over the samples: module
+        docstring), and its terms over ``[t_from, t_final]`` the normalization. The untuned design's loss on that batch is then
+        the number of scored terms (its limit term is 0 without a margin). Stored in ``self.untuned``.
         With ``limits=False`` there is no limit (and no peak to measure).
         """
         batch = self.evaluation_batch()
@@ -484,7 +504,9 @@ class Tuner:
             p, _ = peak_inputs(sample.robot, sample.maneuver, controller, opts.t_final,
                                rtol=opts.rtol, atol=opts.atol, max_steps=opts.max_steps)
             peaks.append(p)
-        u_limit = np.max(np.stack(peaks[1:] or peaks), axis=0)
+        peaks = np.stack(peaks[1:] or peaks)
+        per_sample = self.deterministic and self.config.batch_size > 1 and limits
+        u_limit = peaks if per_sample else np.max(peaks, axis=0)
         if limits and not np.all(np.isfinite(u_limit)):
             raise ValueError("the untuned design fails to simulate on the evaluation batch; "
                              "its peaks cannot set the limits")
@@ -494,7 +516,7 @@ class Tuner:
         # do not move the steps: normalized, each untuned term is 1 to round-off.
         terms = self._terms(unit, batch)
         weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
-                                     limit_weight=limit_weight)
+                                     limit_weight=limit_weight, limit_margin=limit_margin)
         self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
         return weights
 
@@ -542,6 +564,7 @@ class Tuner:
             (_freeze(params, self.frozen), self.weights), batch, self.options
         )
         terms = terms_from_weight_gradient(self.weights, g_weights)
+        terms["limit_excess"] = limit_excess(g_weights)
         return loss, terms, g_params, aux
 
     def evaluate(self, params: TunableParams | None = None) -> dict:
@@ -565,8 +588,10 @@ class Tuner:
 
         The row's losses and terms are those of the parameters before the update: the
         batch mean (``loss``, the terms) and the nominal sample's (``loss_nominal``);
-        ``feasible`` says whether their limit term is 0 (or below; every iterate
-        is feasible under a soft penalty); ``t_switch`` is after
+        ``limit_excess`` is the check integral over the limits themselves
+        (:func:`tuning.limit_excess`) and ``feasible`` whether it is at most
+        :data:`tuning.FEASIBILITY_TOLERANCE` (every iterate is feasible under a soft
+        penalty); ``t_switch`` is after
         the update. With a line-search optimizer the terms are not computed (NaN).
         """
         t0 = time.perf_counter()
@@ -577,17 +602,16 @@ class Tuner:
                 self.optimizer, self.params, self.opt_state, batch, self.weights, self.options,
                 self.frozen)
             losses = None
-            terms = {k: np.nan for k in TERMS}
+            terms = {k: np.nan for k in (*TERMS, "limit_excess")}
             n_failed = 0
             feasible = False
         else:
             loss, terms, grads, aux = self.value_and_grad(self.params, batch)
             losses = np.asarray(aux["losses"])
             n_failed = int(np.sum(np.asarray(aux["status"]) != 0))
-            # No positive excess anywhere; a negative value is the quadrature of a
-            # stage's overshoot under a negative Runge-Kutta weight (tuning._loss). A
-            # soft (softplus) penalty is never exactly 0: it alone holds the limits.
-            feasible = (float(terms["limit"]) <= 0.0
+            # The check over the limits themselves (tuning.limit_excess); a soft
+            # (softplus) penalty is never exactly 0: it alone holds the limits.
+            feasible = (float(terms["limit_excess"]) <= FEASIBILITY_TOLERANCE
                         or float(self.weights.limit_softness) > 0)
         gnorm = float(np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in jax.tree.leaves(grads))))
         loss_f = float(loss)
