@@ -24,7 +24,7 @@ import sys
 _COMMANDS = {
     "reproduce": "jaxflex.cli._reproduce",
     "montecarlo": "jaxflex.cli._montecarlo",
-    "tune": "jaxflex._cli_tune",
+    "tune": "tuning._cli",
     "animate": "jaxflex.cli._animate",
 }
 

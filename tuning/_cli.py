@@ -43,7 +43,7 @@ _OBJECTIVE_HELP = (
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``tune`` on the ``jaxflex`` command's subparsers."""
-    from .cli._main import finite_float, int_in_range, seed
+    from jaxflex.cli import finite_float, int_in_range, seed
 
     positive = finite_float(0, low_open=True)
     parser = subparsers.add_parser(
@@ -138,7 +138,7 @@ def _holdout_weights(weights):
 
 
 def _check_args(args) -> Path:
-    from .cli._main import UsageError
+    from jaxflex.cli import UsageError
 
     lo, hi = 0.05 * args.t_final, 0.95 * args.t_final
     if not lo < args.t_switch < hi:
@@ -226,7 +226,7 @@ def run(args) -> int:
     import jaxflex as jf
     import tuning
 
-    from .plot._tuning import (
+    from jaxflex.plot import (
         plot_holdout_histograms,
         plot_loss_history,
         plot_maneuver_comparison,
