@@ -15,7 +15,6 @@ from pathlib import Path
 
 from ._main import STABILIZERS, finite_float, int_in_range, seed
 
-
 # Bounds of the options (jaxflex.monte_carlo checks n and n_save against the same
 # limits, and n * n_save against the memory available, before compiling).
 MAX_N = 100_000_000  # jaxflex._montecarlo.MAX_N
