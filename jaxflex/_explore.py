@@ -109,6 +109,11 @@ class Run:
             controller's triple pole ``-lambda_e``).
         message: why the run is not usable ("" when it is).
         seconds: wall time of the simulation and its analysis, s.
+        timings: wall times of the parts of the run, s: ``"problem"`` (the robot,
+            maneuver and controller of the settings), ``"simulate"`` (the
+            simulation, gains included), ``"analysis"`` (eigenvalues, metrics),
+            ``"transfer"`` (the results to NumPy) and ``"draw"`` (the figure and the
+            summary).
     """
 
     settings: Settings
@@ -120,6 +125,7 @@ class Run:
     eigenvalues: np.ndarray | None = None
     message: str = ""
     seconds: float = float("nan")
+    timings: dict = dataclasses.field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -181,6 +187,59 @@ def _fmt_eig(e) -> str:
     if abs(e.imag) < 1e-9 * max(1.0, abs(e.real)):
         return f"{e.real:.3g}"
     return f"{e.real:.3g} &plusmn; {abs(e.imag):.3g}j"
+
+
+#: Snapshots of the deformed robot in the figure: four over the motion, one at the end.
+_N_SNAPSHOTS = 5
+
+
+def _range(*values) -> tuple[float, float]:
+    """The smallest and largest finite entry of ``values`` (NaN, NaN if none is)."""
+    x = np.concatenate([np.ravel(np.asarray(v, dtype=np.float64)) for v in values])
+    x = x[np.isfinite(x)]
+    return (float(x.min()), float(x.max())) if x.size else (math.nan, math.nan)
+
+
+def _held_limits(old, lo: float, hi: float) -> tuple[float, float]:
+    """Axis limits for data in ``[lo, hi]``: ``old`` while the data stay inside it and
+    fill at least 40 % of it, else round numbers (ticks of a 4-tick locator) around
+    the data. Held limits keep the axes still from one run to the next, so a change
+    reads against the last run, and let a redraw reuse the drawn background."""
+    from matplotlib.ticker import MaxNLocator
+
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return old if old is not None else (0.0, 1.0)
+    if old is not None and old[0] <= lo and hi <= old[1] and hi - lo >= 0.4 * (old[1] - old[0]):
+        return old
+    pad = 0.04 * (hi - lo) if hi > lo else max(0.1 * abs(lo), 1.0)
+    ticks = MaxNLocator(4).tick_values(lo - pad, hi + pad)
+    return float(ticks[0]), float(ticks[-1])
+
+
+def _equal_aspect(xlim, ylim, ratio: float):
+    """``xlim, ylim`` with one of them widened about its centre so that a unit spans the
+    same length in x and y on axes ``ratio`` times as high as wide."""
+    (x0, x1), (y0, y1) = xlim, ylim
+    if (y1 - y0) < ratio * (x1 - x0):
+        mid, half = 0.5 * (y0 + y1), 0.5 * ratio * (x1 - x0)
+        return (x0, x1), (mid - half, mid + half)
+    mid, half = 0.5 * (x0 + x1), 0.5 * (y1 - y0) / ratio
+    return (mid - half, mid + half), (y0, y1)
+
+
+def _decade(x: float) -> float:
+    """The power of ten at or above ``x`` (> 0)."""
+    return 10.0 ** math.ceil(math.log10(x))
+
+
+def _eig_limits(eig, extra=None):
+    """Limits of the symlog eigenvalue axes: decades around the poles (and ``extra``,
+    the inverse controller's pole), so that they move only when a pole crosses one."""
+    re = np.append(eig.real, [] if extra is None else [extra])
+    left = _decade(1.2 * max(-re.min(initial=0.0), 0.1))
+    right = _decade(1.2 * re.max(initial=0.0)) if re.max(initial=0.0) > 0.05 else 0.1
+    top = _decade(1.2 * max(np.abs(eig.imag).max(initial=0.0), 0.1))
+    return (-left, right), (-top, top)
 
 
 class Explorer(widgets.VBox):
@@ -364,13 +423,25 @@ class Explorer(widgets.VBox):
             run.message = (f"t_s = {settings.t_switch:g} s is beyond the horizon "
                            f"{settings.horizon:g} s: move t_s back or pick a longer horizon.")
             return run
-        start = time.perf_counter()
+        start = clock = time.perf_counter()
+
+        def lap(name):
+            nonlocal clock
+            now = time.perf_counter()
+            run.timings[name], clock = now - clock, now
+
         try:
             run.robot, run.maneuver, run.controller = self.problem(settings)
-            traj = simulate(run.robot, run.maneuver, run.controller, settings.horizon,
-                            **self.simulate_options())
-            gains_ok, eig, metrics = _analyze_jit(run.robot, run.maneuver, run.controller, traj)
-            traj, gains_ok, eig, metrics = jax.device_get((traj, gains_ok, eig, metrics))
+            lap("problem")
+            traj = jax.block_until_ready(simulate(
+                run.robot, run.maneuver, run.controller, settings.horizon,
+                **self.simulate_options()))
+            lap("simulate")
+            analysis = jax.block_until_ready(
+                _analyze_jit(run.robot, run.maneuver, run.controller, traj))
+            lap("analysis")
+            traj, (gains_ok, eig, metrics) = jax.device_get((traj, analysis))
+            lap("transfer")
         except Exception as err:  # noqa: BLE001  (shown in the interface, never raised)
             text = str(err)
             if "care/lqr" in text:  # equinox's raise mode (EQX_ON_ERROR=raise)
@@ -481,7 +552,7 @@ class Explorer(widgets.VBox):
         except Exception as err:  # noqa: BLE001
             run.message = run.message or f"drawing failed: {type(err).__name__}: {err}"
             summary = ""
-        drawn = time.perf_counter() - start
+        run.timings["draw"] = drawn = time.perf_counter() - start
         self.runs += 1
         self.result = run
         self.message.value = "" if not run.message else (
@@ -498,10 +569,19 @@ class Explorer(widgets.VBox):
 
     # ------------------------------------------------------------ the figure
     def _setup_figure(self) -> None:
-        """The figure, its axes and its lines, made once; a redraw only changes their
-        data (and redraws the snapshots), which keeps it fast."""
+        """The figure, its axes and every artist that shows a run, made once.
+
+        A redraw changes the artists' data only. Everything that shows a run is
+        ``animated`` (matplotlib's full draw leaves it out), so the full draw makes
+        the background alone: frames, ticks, tick labels, titles, grids. The limits
+        are held between runs while the data fit them (:func:`_held_limits`), and a
+        redraw whose limits are those of the background restores the background and
+        draws only the run's artists on it (matplotlib's blitting).
+        """
+        import matplotlib as mpl
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
+        from matplotlib.patches import Polygon
         from matplotlib.ticker import MaxNLocator
 
         robot = self._robot0
@@ -532,7 +612,7 @@ class Explorer(widgets.VBox):
         for j, name in enumerate(names):
             line(ax["inputs"], ("u", j), lw=0.9, label=name, ls="-" if j < robot.p else "--")
         # Units in the titles, titles at a fixed height and the line key in HTML (see
-        # _key_html): text is most of the cost of a redraw, and this way matplotlib
+        # _key_html): text is most of the cost of a full draw, and this way matplotlib
         # draws no legend and places no axis label around the tick labels.
         titles = {"positions": "positions x0, y0 [m] vs t [s] (thick: reference)",
                   "angles": "angles [deg] vs t [s] (thick: reference)",
@@ -543,7 +623,6 @@ class Explorer(widgets.VBox):
             a.xaxis.set_major_locator(MaxNLocator(4))
             a.yaxis.set_major_locator(MaxNLocator(4))
             a.set_title(title, y=1.0, fontsize="medium")
-            a.grid(True, lw=0.3)
             lines[("switch", key)] = a.axvline(0.0, color="0.5", lw=0.8, ls="--", zorder=0)
         e = ax["eigenvalues"]
         line(e, "eig", ls="none", marker="x", color="C0", ms=7, label="the stabilizer's loop")
@@ -557,12 +636,43 @@ class Explorer(widgets.VBox):
         e.set_yscale("symlog", linthresh=0.1)
         e.set_title("closed-loop eigenvalues at the target [1/s]: Re, Im (symlog)", y=1.0,
                     fontsize="medium")
-        e.grid(True, lw=0.3)
-        self._figure, self._axes, self._lines = fig, ax, lines
+        # The snapshots of the deformed robot: per snapshot the platform's outline, the
+        # links, their roots and the last tip, coloured dark (early) to light (late).
+        snap = ax["snapshots"]
+        snap.xaxis.set_major_locator(MaxNLocator(5))
+        snap.yaxis.set_major_locator(MaxNLocator(5))
+        snap.set_title("snapshots [m] (dark to light: the times in the table below)", y=1.0,
+                       fontsize="medium")
+        shots = {"path": snap.plot([], [], color="0.7", lw=0.8, ls="--", zorder=0)[0]}
+        viridis = mpl.colormaps["viridis"]
+        for n in range(_N_SNAPSHOTS):
+            color = viridis(n / (_N_SNAPSHOTS - 1))
+            shots[("platform", n)] = snap.add_patch(
+                Polygon(np.zeros((4, 2)), closed=True, fill=False, ec=color, lw=1.3))
+            for i in range(robot.n_links):
+                shots[("link", n, i)] = snap.plot([], [], color=color, lw=1.8)[0]
+            shots[("roots", n)] = snap.plot([], [], "o", color=color, ms=3)[0]
+            shots[("tip", n)] = snap.plot([], [], "s", color=color, ms=4)[0]
+        self._factor = snap.text(0.02, 0.98, "", transform=snap.transAxes, va="top",
+                                 ha="left", fontsize="small",
+                                 bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9))
+        for a in ax.values():
+            a.grid(True, lw=0.3)
         self._title = fig.suptitle("", fontsize="medium")
         self._blank = fig.text(0.5, 0.5, "no run for these settings (see the message)",
                                ha="center", va="center", fontsize="large",
                                bbox=dict(fc="white", ec="0.6"))
+        self._figure, self._axes, self._lines, self._shots = fig, ax, lines, shots
+        # The titles and the magnification change seldom: they are drawn with the
+        # background, whose key they are part of (text costs the most to draw).
+        self._animated = sorted([*lines.values(), *shots.values()],
+                                key=lambda a: a.get_zorder())
+        for artist in (*self._animated, self._blank):
+            artist.set_animated(True)
+        self._limits: dict = {}
+        self._magnification = None
+        self._background = None
+        self._background_key = None
 
     def _key_html(self) -> str:
         """The colours of the figure's lines, by panel (the figure draws no legend)."""
@@ -594,65 +704,132 @@ class Explorer(widgets.VBox):
         return f"<table style='font-size:85%'>{rows}</table>"
 
     def _draw(self, run: Run) -> None:
-        from .plot._reproduce import plot_snapshots
-
+        """Redraw the figure for ``run`` and put its PNG in :attr:`image`."""
         if self._figure is None:
             self._setup_figure()
             self.key.value = self._key_html()
-        ax, lines = self._axes, self._lines
+        lines, limits = self._lines, self._limits
         s, traj = run.settings, run.trajectory
         self._title.set_text(f"{self._robot0.label}; stabilizer {s.stabilizer}, "
-                             f"t_s = {s.t_switch:g} s, horizon {s.horizon:g} s")
+                             f"horizon {s.horizon:g} s (dashed: the switch at t_s)")
+        self._factor.set_text("")
         self._blank.set_visible(traj is None)
         empty = np.zeros(0)
         if traj is None:
-            t = y = yr = w = u = None
+            for artist in self._animated:
+                artist.set_visible(False)
         else:
+            for artist in self._animated:
+                artist.set_visible(True)
             t, y, yr = np.asarray(traj.ts), _finite(traj.y), _finite(traj.y_ref)
-            w, u = _finite(traj.tip_deflection) * 1e3, _finite(traj.u)
-        for key, artist in lines.items():
-            kind, k = key if isinstance(key, tuple) else (key, None)
-            if kind in ("ref", "y", "w", "u"):
-                data = {"ref": yr, "y": y, "w": w, "u": u}[kind]
-                if data is None:
-                    artist.set_data(empty, empty)
-                else:
+            data = {"ref": yr, "y": y, "w": _finite(traj.tip_deflection) * 1e3,
+                    "u": _finite(traj.u)}
+            for key, artist in lines.items():
+                kind, k = key if isinstance(key, tuple) else (key, None)
+                if kind in data:
                     scale = _DEG if kind in ("ref", "y") and k >= 2 else 1.0
-                    artist.set_data(t, data[:, k] * scale)
-            elif kind == "switch":
-                t_s = float(traj.t_switch) if traj is not None else math.nan
-                artist.set_visible(math.isfinite(t_s))
-                if math.isfinite(t_s):
-                    artist.set_xdata([t_s, t_s])
-        eig = run.eigenvalues
-        if traj is not None and eig is not None and np.all(np.isfinite(eig)):
-            lines["eig"].set_data(eig.real, eig.imag)
+                    artist.set_data(t, data[kind][:, k] * scale)
+            t_s = float(traj.t_switch)
+            for key in ("positions", "angles", "tips", "inputs"):
+                switch = lines[("switch", key)]
+                switch.set_visible(math.isfinite(t_s))
+                switch.set_xdata([t_s, t_s])
+            band = SETTLE_TIP * 1e3  # the tips' panel shows its 1 mm band
+            for key, values in (("positions", (y[:, :2], yr[:, :2])),
+                                ("angles", (y[:, 2:] * _DEG, yr[:, 2:] * _DEG)),
+                                ("tips", (data["w"], [-band, band])), ("inputs", (data["u"],))):
+                limits[key] = ((0.0, s.horizon),
+                               _held_limits(limits.get(key, (None, None))[1], *_range(*values)))
+            eig = run.eigenvalues
+            if eig is not None and np.all(np.isfinite(eig)):
+                lines["eig"].set_data(eig.real, eig.imag)
+            else:
+                eig = np.zeros(0, complex)
+                lines["eig"].set_data(empty, empty)
+            inverse = s.stabilizer != "composite"
+            lines["inverse"].set_data([-s.lambda_e] if inverse else empty,
+                                      [0.0] if inverse else empty)
+            limits["eigenvalues"] = _eig_limits(eig, -s.lambda_e if inverse else None)
+            self._set_snapshots(run)
+        key = (*(limits.get(name) for name in self._axes), self._title.get_text(),
+               self._factor.get_text())
+        canvas = self._figure.canvas
+        if key != self._background_key:
+            for name, lim in zip(self._axes, key[:len(self._axes)]):
+                if lim is not None:
+                    a = self._axes[name]
+                    if name == "snapshots":  # equal scales in x and y
+                        box = a.get_position()
+                        lim = _equal_aspect(*lim, box.height * self._figure.get_figheight()
+                                            / (box.width * self._figure.get_figwidth()))
+                    a.set_xlim(*lim[0])
+                    a.set_ylim(*lim[1])
+            canvas.draw()  # the background: the animated artists are left out
+            self._background = canvas.copy_from_bbox(self._figure.bbox)
+            self._background_key = key
         else:
-            lines["eig"].set_data(empty, empty)
-        inverse = traj is not None and s.stabilizer != "composite"
-        lines["inverse"].set_data([-s.lambda_e] if inverse else empty,
-                                  [0.0] if inverse else empty)
-        for key in ("positions", "angles", "tips", "inputs", "eigenvalues"):
-            ax[key].relim()
-            ax[key].autoscale_view()
-        snap = ax["snapshots"]
-        snap.cla()
-        if traj is not None:
-            finite = np.asarray(traj.ts)[np.all(np.isfinite(np.asarray(traj.z)), axis=1)]
-            if finite.size:
-                # Four snapshots over the motion (to the end of the reference or the
-                # switch, whichever is later) and one at the end of the run.
-                span = min(finite[-1], max(s.tau, s.t_switch))
-                times = np.append(np.linspace(finite[0], span, 4), finite[-1])
-                plot_snapshots(run.robot, traj, times, ax=snap)
-                # The times go in the title: a legend placed "best" among the snapshots'
-                # lines costs more to draw than the rest of the axes.
-                snap.get_legend().remove()
-                snap.set_title("snapshots at t = " + ", ".join(f"{x:.3g}" for x in times)
-                               + " s (dark to light)", y=1.0, fontsize="medium")
+            canvas.restore_region(self._background)
+        for artist in self._animated:
+            if artist.get_visible():
+                artist.axes.draw_artist(artist)
+        if self._blank.get_visible():
+            self._figure.draw_artist(self._blank)
+        from PIL import Image
+
+        w, h = canvas.get_width_height(physical=True)
+        rgba = Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
         buf = io.BytesIO()
-        self._figure.savefig(buf, format="png", pil_kwargs={"compress_level": 1})
+        rgba.convert("RGB").save(buf, format="png", compress_level=1)
         self.image.value = buf.getvalue()
+
+    def _snapshot_rows(self, run: Run):
+        """The finite save times of ``run``, its finite coordinates and the indices of
+        the snapshots among them: four over the motion (to the end of the reference or
+        the switch, whichever is later) and one at the end; ``None`` if no state is
+        finite."""
+        ts, Z = np.asarray(run.trajectory.ts), np.asarray(run.trajectory.z)
+        rows = np.flatnonzero(np.all(np.isfinite(Z), axis=1))
+        if rows.size == 0:
+            return None
+        ts, Z, s = ts[rows], Z[rows], run.settings
+        span = min(ts[-1], max(s.tau, s.t_switch))
+        times = np.append(np.linspace(ts[0], span, _N_SNAPSHOTS - 1), ts[-1])
+        return ts, Z, np.abs(ts[None, :] - times[:, None]).argmin(axis=1)
+
+    def _set_snapshots(self, run: Run) -> None:
+        """Put ``run``'s snapshots of the deformed robot (:meth:`_snapshot_rows`) in the
+        snapshot artists."""
+        from .plot._geometry import nice_factor, robot_geometry
+
+        shots, found = self._shots, self._snapshot_rows(run)
+        if found is None:
+            for artist in shots.values():
+                artist.set_visible(False)
+            return
+        ts, Z, idx = found
+        worst = float(np.max(robot_geometry(run.robot, Z[idx], 1.0)[2]))
+        reach = 0.25 * float(np.min(np.asarray(run.robot.link_length)))
+        fit = reach / worst if worst > 0 else 1.0  # the largest drawn deflection: reach
+        # The last factor is kept while it draws that deflection within 2.5x of reach
+        # (a factor changes the background's text, and the same factor from one run to
+        # the next compares the deflections).
+        factor = self._magnification
+        if factor is None or not fit / 2.5 <= factor <= 2.5 * max(fit, 1.0):
+            factor = nice_factor(fit)
+        self._magnification = factor
+        platforms, links, _ = robot_geometry(run.robot, Z[idx], factor)
+        shots["path"].set_data(Z[:, 0], Z[:, 1])
+        for n in range(_N_SNAPSHOTS):
+            shots[("platform", n)].set_xy(platforms[n])
+            for i in range(links.shape[1]):
+                shots[("link", n, i)].set_data(links[n, i, :, 0], links[n, i, :, 1])
+            shots[("roots", n)].set_data(links[n, :, 0, 0], links[n, :, 0, 1])
+            shots[("tip", n)].set_data(links[n, -1, -1:, 0], links[n, -1, -1:, 1])
+        self._factor.set_text(f"deflections magnified x{factor:g}")
+        points = np.concatenate([platforms.reshape(-1, 2), links.reshape(-1, 2), Z[:, :2]])
+        old = self._limits.get("snapshots", (None, None))
+        self._limits["snapshots"] = tuple(
+            _held_limits(old[d], *_range(points[:, d])) for d in (0, 1))
 
     def _summary_html(self, run: Run) -> str:
         if run.trajectory is None:
@@ -673,6 +850,10 @@ class Explorer(widgets.VBox):
             ("peak tip deflection, mm", peak),
             ("peak |u|, N / N m", ", ".join(f"{x:.3g}" for x in np.asarray(m.peak_input))),
         ]
+        found = self._snapshot_rows(run)
+        if found is not None:
+            rows.append(("snapshots (dark to light) at t, s",
+                         ", ".join(f"{found[0][j]:.3g}" for j in found[2])))
         eig = run.eigenvalues
         if eig is not None and np.all(np.isfinite(eig)):
             upper = sorted({complex(round(e.real, 9), round(abs(e.imag), 9)) for e in eig},

@@ -149,6 +149,20 @@ def test_each_change_of_value_resimulates_without_compiling(explorer):
         previous, image, runs = explorer.result.trajectory, explorer.png(), explorer.runs
 
 
+def test_a_redraw_on_the_drawn_background_equals_a_full_draw(explorer, monkeypatch):
+    canvas = explorer._figure.canvas
+    full_draws, draw = [], canvas.draw
+    monkeypatch.setattr(canvas, "draw", lambda: (full_draws.append(1), draw())[1])
+    value = explorer.controls["lambda_e"].value
+    explorer.controls["lambda_e"].value = value + 0.05  # nothing moves off the reference
+    assert explorer.result.ok and not full_draws  # the limits held: background reused
+    kept = explorer.png()
+    explorer._background_key = None  # forget the background: the next redraw is full
+    explorer._draw(explorer.result)
+    assert len(full_draws) == 1 and explorer.png() == kept
+    explorer.controls["lambda_e"].value = value
+
+
 def test_a_new_stabilizer_compiles_once_and_then_only_values_change(explorer):
     assert change(explorer, "stabilizer", "decoupled") > 0  # its own program
     assert_matches_simulate(explorer)
