@@ -281,6 +281,29 @@ def test_export_round_trips_through_load_tuned(explorer, tmp_path):
     explorer.controls["t_switch"].value = 1.5
 
 
+def test_export_runs_in_jaxflex_montecarlo(tmp_path, monkeypatch):
+    """The paper robot's export, read by ``jaxflex montecarlo --gains`` (with the
+    options of tests/test_cli_tune.py's run, whose compiled program it shares through
+    the persistent cache). The explorer is built without its first run: the export
+    needs the settings only."""
+    from jaxflex._explore import Explorer
+    from jaxflex.cli import main
+
+    monkeypatch.setattr(Explorer, "_request", lambda self: None)
+    ex = jf.explore(horizons=(6.0,), sync=True)
+    assert ex.result is None
+    ex.controls["t_switch"].value = 3.0
+    ex.controls["log_q"].value = 0.5
+    path = ex.export(str(tmp_path / "gains.json"))
+    assert path is not None, ex.message.value
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--gains", path, "--n", "2", "--chunk", "2", "--t-final", "6",
+                 "--n-save", "11", "--no-progress", "--no-plots", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n"] == 2 and summary["options"]["t_switch"] == pytest.approx(3.0)
+    assert summary["options"]["stabilizer"] == "composite"
+
+
 def test_animate_shows_an_inline_animation(explorer):
     explorer.animate_button.click()
     (output,) = explorer.animation.outputs
