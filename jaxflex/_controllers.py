@@ -28,12 +28,12 @@ from collections.abc import Callable
 from typing import ClassVar, Literal, NamedTuple, get_args
 
 import equinox as eqx
-from equinox import AbstractVar
 import jax
 import jax.numpy as jnp
 import numpy as np
+from equinox import AbstractVar
 
-from ._checks import _show, check_finite, check_shape, is_concrete
+from ._checks import check_finite, check_in_range, check_positive, check_shape, is_concrete
 from ._custom_types import Array, Float, PyTree
 from ._linalg import lu_solve, matvec
 from ._linearize import _decoupled_model, _linearize
@@ -303,16 +303,9 @@ class PaperController(AbstractController):
         return self.t_switch if self._design.switched else None
 
     def check(self, robot, maneuver, t_final):
-        check_finite("lambda_e", self.lambda_e)
-        if is_concrete(self.lambda_e) and not float(self.lambda_e) > 0:
-            raise ValueError(f"lambda_e = {_show(self.lambda_e)}; expected > 0 (1/s)")
+        check_positive("lambda_e", self.lambda_e, note="1/s")
         if self.switch_time() is not None:
-            check_finite("t_switch", self.t_switch)
-            if is_concrete(self.t_switch) and not 0.0 <= float(self.t_switch) <= t_final:
-                raise ValueError(
-                    f"t_switch = {_show(self.t_switch)} s; expected 0 <= t_switch <= "
-                    f"t_final = {t_final} s"
-                )
+            check_in_range("t_switch", self.t_switch, 0.0, t_final, note="s, at most t_final")
         law = self._design.law
         if law == "F":
             _check_matrix("Q", self.Q, 2 * robot.n, definite=False)
@@ -326,11 +319,7 @@ class PaperController(AbstractController):
             _check_matrix("Q_f", self.Q_f, 2 * robot.nq, definite=False)
             _check_matrix("R_f", self.R_f, robot.n_actuators, definite=True)
         if law == "velocity":
-            check_finite("velocity_gain", self.velocity_gain)
-            if is_concrete(self.velocity_gain) and not float(self.velocity_gain) >= 0:
-                raise ValueError(
-                    f"velocity_gain = {_show(self.velocity_gain)}; expected >= 0"
-                )
+            check_positive("velocity_gain", self.velocity_gain, allow_zero=True)
 
     def prepare(self, robot, maneuver):
         from ._riccati import lqr

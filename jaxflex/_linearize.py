@@ -15,7 +15,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._checks import check_finite, check_shape
+from ._checks import check_finite, check_instance, check_shape
 from ._custom_types import Array, Float
 from ._mechanics import (
     _damping_diag,
@@ -84,8 +84,7 @@ def _decoupled_model(robot: Robot, y_star) -> DecoupledModel:
 
 
 def _check(robot, y_star):
-    if not isinstance(robot, Robot):
-        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    check_instance("robot", robot, Robot, "a jaxflex.Robot")
     validate_robot(robot)
     check_shape("y_star", y_star, (robot.p,))
     check_finite("y_star", y_star)

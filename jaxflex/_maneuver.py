@@ -12,7 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_finite, check_positive, check_shape, is_concrete
+from ._checks import check_finite, check_positive, check_shape, fail, is_concrete
 from ._custom_types import Array, Float
 
 
@@ -31,11 +31,11 @@ def s_curve(s):
     """
     if is_concrete(s):
         try:
-            arr = np.asarray(s, dtype=np.float64)
+            finite = bool(np.all(np.isfinite(np.asarray(s, dtype=np.float64))))
         except (TypeError, ValueError):
-            raise ValueError(f"s = {s!r}; expected a real number or array "
-                             "(normalized time t / tau)") from None
-        check_finite("s", arr)
+            finite = False
+        if not finite or s is None:
+            fail("s", s, "a finite real number or array (normalized time t / tau)")
     inside = (s > 0.0) & (s < 1.0)
     sc = jnp.clip(s, 0.0, 1.0)
     S = sc**3 * (10.0 - 15.0 * sc + 6.0 * sc**2)
@@ -69,7 +69,7 @@ class Maneuver(eqx.Module):
                 f"y0 has shape {np.shape(self.y0)} and y_target {np.shape(self.y_target)}; "
                 "expected two vectors of the same length p = 3 + N"
             )
-        check_positive("tau", self.tau)
+        check_positive("tau", self.tau, note="s")
         if self.q0 is not None:
             check_finite("q0", self.q0)
         if self.zd0 is not None:

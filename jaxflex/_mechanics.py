@@ -29,7 +29,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_state
+from ._checks import check_instance, check_int, check_state
 from ._custom_types import Array, Float
 from ._linalg import matvec, spd_solve
 from ._modes import cantilever_roots, modal_integrals
@@ -343,8 +343,7 @@ def _payload_position(robot: Robot, z):
 
 
 def _entry(robot, **state):
-    if not isinstance(robot, Robot):
-        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    check_instance("robot", robot, Robot, "a jaxflex.Robot")
     validate_robot(robot)
     check_state(robot, **state)
 
@@ -480,9 +479,8 @@ _arm_jit = eqx.filter_jit(_arm_points)
 def arm_points(robot: Robot, z, k: int = 21) -> Float[Array, "N k 2"]:
     """``k`` points along each deformed link (root to tip) in the inertial frame, m."""
     _entry(robot, z=z)
-    if not isinstance(k, (int, np.integer)) or k < 2:
-        raise ValueError(f"k = {k!r}; expected an integer >= 2")
-    return _arm_jit(robot, jnp.asarray(z, float), int(k))
+    k = check_int("k", k, 2)
+    return _arm_jit(robot, jnp.asarray(z, float), k)
 
 
 _payload_jit = eqx.filter_jit(_payload_position)

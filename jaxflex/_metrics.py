@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_shape
+from ._checks import check_instance, check_shape
 from ._custom_types import Array, Float
 from ._maneuver import Maneuver
 from ._mechanics import energy, mass_matrix
@@ -92,9 +92,7 @@ def residual_energy(robot: Robot, z, zd) -> Float[Array, ""]:
 def _check_metrics_input(robot, maneuver, traj) -> None:
     for name, value, kind in (("robot", robot, Robot), ("maneuver", maneuver, Maneuver),
                               ("traj", traj, Trajectory)):
-        if not isinstance(value, kind):
-            raise ValueError(f"{name} is a {type(value).__name__}; expected a "
-                             f"jaxflex.{kind.__name__}")
+        check_instance(name, value, kind, f"a jaxflex.{kind.__name__}")
     if np.ndim(traj.ts) != 1:
         raise ValueError(
             f"traj.ts has shape {np.shape(traj.ts)}; expected (T,): trajectory_metrics "

@@ -27,19 +27,17 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import _show, check_finite, check_positive, is_concrete
+from ._checks import check_finite, check_int, check_positive, check_shape, is_concrete, show
 
 
 def _check_n_modes(n_modes) -> None:
-    if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or n_modes < 0:
-        raise ValueError(f"n_modes = {n_modes!r}; expected an integer >= 0")
+    check_int("n_modes", n_modes, 0)
 
 
 def _check_station(xi, length) -> None:
     """``length`` a positive scalar, ``xi`` finite and on the link (concrete values only)."""
-    if np.ndim(length) != 0:
-        raise ValueError(f"length has shape {np.shape(length)}; expected a scalar (m)")
-    check_positive("length", length)
+    check_shape("length", length, ())
+    check_positive("length", length, note="m")
     check_finite("xi", xi)
     if not (is_concrete(xi) and is_concrete(length)):
         return
@@ -47,8 +45,8 @@ def _check_station(xi, length) -> None:
     slack = 1e-12 * ell  # rounding of a station computed as a fraction of the length
     if x.size and not (x.min() >= -slack and x.max() <= ell + slack):
         raise ValueError(
-            f"xi = {_show(x)} m is outside the link; expected 0 <= xi <= length = "
-            f"{_show(ell)} m"
+            f"xi = {show(x)} m is outside the link; expected 0 <= xi <= length = "
+            f"{show(ell)} m"
         )
 
 

@@ -115,6 +115,7 @@ device count; GPUs were not measured).
 from __future__ import annotations
 
 import abc
+import dataclasses
 import os
 import time
 from collections.abc import Sequence
@@ -125,7 +126,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._checks import _show, check_finite, is_concrete
+from ._checks import (
+    check_in_range,
+    check_instance,
+    check_int,
+    check_number,
+    check_positive,
+    check_shape,
+    fail,
+)
 from ._controllers import AbstractController, Prepared
 from ._custom_types import Array, Float, Int
 from ._maneuver import Maneuver
@@ -258,18 +267,11 @@ class Scatter(AbstractScatter):
     def __check_init__(self):
         for name in self.__dataclass_fields__:
             value = getattr(self, name)
-            check_finite(f"Scatter.{name}", value)
-            if np.ndim(value) != 0:
-                raise ValueError(f"Scatter.{name} has shape {np.shape(value)}; expected ()")
-            if is_concrete(value) and float(value) < 0:
-                raise ValueError(f"Scatter.{name} = {_show(value)}; expected a half-width >= 0")
+            check_shape(f"Scatter.{name}", value, ())
+            check_positive(f"Scatter.{name}", value, allow_zero=True, note="a half-width")
         for name in ("mass", "EI", "payload"):
-            value = getattr(self, name)
-            if is_concrete(value) and float(value) >= 1:
-                raise ValueError(
-                    f"Scatter.{name} = {_show(value)}; a relative half-width must be < 1 "
-                    "(the parameter must stay positive)"
-                )
+            check_in_range(f"Scatter.{name}", getattr(self, name), 0.0, 1.0, high_open=True,
+                           note="a relative half-width: the parameter must stay positive")
 
     @classmethod
     def none(cls) -> Scatter:
@@ -485,14 +487,6 @@ MAX_N_SAVE = 1_000_000
 MAX_N = 100_000_000
 
 
-def _check_int(name, value, minimum, maximum=None):
-    if (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum
-            or (maximum is not None and value > maximum)):
-        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
-        raise ValueError(f"{name} = {value!r}; expected an integer {bound}")
-    return int(value)
-
-
 def _available_memory() -> int | None:
     """Bytes of memory available to this process (Linux ``MemAvailable``), or None."""
     try:
@@ -512,10 +506,10 @@ def _check_sizes(robot: Robot, n: int, chunk: int, simulate_kwargs: dict, save_t
     ``3 n + 3 p + m`` floats each) and the host gathers ``n * n_save * N`` tip deflections
     (``save_tips``); both must fit in the memory available now.
     """
-    _check_int("n", n, 1, MAX_N)
+    check_int("n", n, 1, MAX_N)
     n_save = simulate_kwargs.get("n_save", 201)
     if simulate_kwargs.get("ts") is None:
-        n_save = _check_int("n_save", n_save, 2, MAX_N_SAVE)
+        n_save = check_int("n_save", n_save, 2, MAX_N_SAVE)
     else:
         n_save = int(np.size(simulate_kwargs["ts"]))
     per_state = 8 * (3 * robot.n + 3 * robot.p + robot.m)
@@ -708,18 +702,117 @@ def monte_carlo(
     Raises:
         ValueError: malformed arguments (before anything is compiled or integrated).
     """
-    if not isinstance(robot, Robot):
-        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    job = _checked_job(robot, controller, n, maneuver, seed, t_final, chunk, distribution,
+                       devices, save_tips, batch_max_steps, simulate_kwargs)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=job.n, unit="maneuvers", disable=not progress, dynamic_ncols=True,
+               smoothing=0.3)
+    bar.set_description("compiling")
+    t0, c0 = time.perf_counter(), time.process_time()
+    draw, sim = _compile(job)
+    compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    bar.set_description("simulating")
+    bar.reset(total=job.n)  # the rate and ETA count from here, not from the compile
+
+    t1, c1 = time.perf_counter(), time.process_time()
+    outputs, stragglers, layout = _run_chunks(job, draw, sim, bar)
+    run_s, run_cpu_s = time.perf_counter() - t1, time.process_time() - c1
+    bar.close()
+    merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:job.n], *outputs)
+
+    t2 = time.perf_counter()
+    _rerun_stragglers(job, stragglers, merged, progress)
+    rerun_s = time.perf_counter() - t2
+    timing = {
+        "compile_s": compile_s,
+        "compile_cpu_s": compile_cpu_s,
+        "run_s": run_s,
+        "run_cpu_s": run_cpu_s,
+        "maneuvers_per_s": job.n / (run_s + rerun_s) if run_s + rerun_s > 0 else None,
+        "batch_max_steps": job.batch_max_steps,
+        "n_rerun": len(stragglers),
+        "rerun_s": rerun_s,
+    }
+    return _result(job, merged, layout, timing)
+
+
+# The steps of monte_carlo: the checks (_checked_job), the two compiled programs
+# (_compile), the chunks (_run_chunks), the stragglers (_rerun_stragglers) and the
+# result (_result).
+
+
+@dataclasses.dataclass
+class _Job:
+    """A checked :func:`monte_carlo` call: what every later step reads."""
+
+    robot: Robot
+    maneuver: Maneuver
+    controller: AbstractController
+    distribution: AbstractScatter
+    n: int
+    seed: int
+    t_final: float
+    save_tips: bool
+    simulate_kwargs: dict  # the options of simulate, max_steps left out
+    max_steps: int
+    batch_max_steps: int
+    devices: list
+    size: int  # samples per compiled chunk, a multiple of the device count
+
+    # Derived from the fields above:
+    params: object = dataclasses.field(init=False)  # the array leaves of the four inputs
+    static: object = dataclasses.field(init=False)  # everything else (fixes the programs)
+    draw_fn: object = dataclasses.field(init=False)  # the jitted draw (_make_prepare_fn)
+    seed_host: np.ndarray = dataclasses.field(init=False)
+    mesh: Mesh = dataclasses.field(init=False)  # the devices as a 1-D mesh
+
+    def __post_init__(self):
+        self.params, self.static = eqx.partition(
+            (self.robot, self.maneuver, self.controller, self.distribution), eqx.is_array)
+        self.draw_fn = _make_prepare_fn(self.static)
+        self.seed_host = np.asarray(self.seed, dtype=np.uint32)
+        self.mesh = Mesh(np.asarray(self.devices), (_BATCH,))
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n // self.size)
+
+    def indices(self, c: int) -> np.ndarray:
+        """The sample indices of chunk ``c``, the last chunk padded with its last index."""
+        idx = np.arange(c * self.size, (c + 1) * self.size)
+        return np.minimum(idx, self.n - 1).astype(np.int32)
+
+    def compile_sim(self, simulate_kwargs: dict, mesh: Mesh, batch: int):
+        """The chunk program for ``batch`` samples sharded over ``mesh``, compiled."""
+        sharding = NamedSharding(mesh, PartitionSpec(_BATCH))
+        replicated = NamedSharding(mesh, PartitionSpec())
+
+        def spec(x):
+            return jax.ShapeDtypeStruct((batch,) + x.shape[1:], x.dtype, sharding=sharding)
+
+        drawn0 = jax.eval_shape(self.draw_fn, self.indices(0), self.seed_host, self.params)
+        fn = _make_chunk_fn(self.static, self.t_final, self.save_tips, simulate_kwargs, mesh)
+        params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                             sharding=replicated), self.params)
+        return fn.lower(*jax.tree.map(spec, drawn0[1:]), params).compile()
+
+    def cache_key(self, simulate_kwargs: dict, devices, size: int):
+        return _cache_key(self.static, self.params, self.t_final, self.save_tips,
+                          simulate_kwargs, devices, size)
+
+
+def _checked_job(robot, controller, n, maneuver, seed, t_final, chunk, distribution, devices,
+                 save_tips, batch_max_steps, simulate_kwargs) -> _Job:
+    """Every argument of :func:`monte_carlo` checked, before anything compiles."""
+    check_instance("robot", robot, Robot, "a jaxflex.Robot")
     validate_robot(robot)
-    if not isinstance(controller, AbstractController):
-        raise ValueError(f"controller = {controller!r}; expected a jaxflex controller "
-                         "(e.g. jaxflex.paper_controller(robot))")
-    n = _check_int("n", n, 1)
-    chunk = _check_int("chunk", chunk, 1)
-    seed = _check_int("seed", seed, 0, SEED_LIMIT - 1)
-    if not (isinstance(t_final, (int, float, np.integer, np.floating)) and t_final > 0):
-        raise ValueError(f"t_final = {t_final!r}; expected a positive number of seconds")
-    t_final = float(t_final)
+    check_instance("controller", controller, AbstractController,
+                   "a jaxflex controller (e.g. jaxflex.paper_controller(robot))")
+    n = check_int("n", n, 1)
+    chunk = check_int("chunk", chunk, 1)
+    seed = check_int("seed", seed, 0, SEED_LIMIT - 1)
+    t_final = check_number("t_final", t_final, 0, low_open=True, note="s")
     if maneuver is None:
         if robot.n_links != 2:
             raise ValueError(
@@ -727,104 +820,85 @@ def monte_carlo(
                 f"{robot.n_links} links: pass a jaxflex.Maneuver"
             )
         maneuver = Maneuver.paper()
-    if not isinstance(maneuver, Maneuver):
-        raise ValueError(f"maneuver = {maneuver!r}; expected a jaxflex.Maneuver")
+    check_instance("maneuver", maneuver, Maneuver, "a jaxflex.Maneuver")
     maneuver.check(robot)
     controller.check(robot, maneuver, t_final)
     distribution = Scatter() if distribution is None else distribution
-    if not isinstance(distribution, AbstractScatter):
-        raise ValueError(f"distribution = {distribution!r}; expected a jaxflex.Scatter "
-                         "(or an AbstractScatter)")
+    check_instance("distribution", distribution, AbstractScatter,
+                   "a jaxflex.Scatter (or an AbstractScatter)")
     distribution.check(robot, maneuver)
+    simulate_kwargs = dict(simulate_kwargs)
     if "throw" in simulate_kwargs:
         raise ValueError("throw is not an option of monte_carlo: failed samples are reported")
-    max_steps = _check_int("max_steps", simulate_kwargs.pop("max_steps", DEFAULT_MAX_STEPS), 1)
+    max_steps = check_int("max_steps", simulate_kwargs.pop("max_steps", DEFAULT_MAX_STEPS), 1)
     _check_sizes(robot, n, chunk, simulate_kwargs, save_tips)
     if batch_max_steps is None:
         batch_max_steps = min(max_steps, max(2_000, int(np.ceil(1_000 * t_final))))
-    batch_max_steps = min(_check_int("batch_max_steps", batch_max_steps, 1), max_steps)
+    batch_max_steps = min(check_int("batch_max_steps", batch_max_steps, 1), max_steps)
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
-        raise ValueError("devices is empty; expected at least one jax device")
-    n_dev = len(devices)
-    size = -(-min(chunk, n) // n_dev) * n_dev  # samples per compiled chunk
-    n_chunks = -(-n // size)
+        fail("devices", devices, "at least one jax device")
+    size = -(-min(chunk, n) // len(devices)) * len(devices)
+    return _Job(robot=robot, maneuver=maneuver, controller=controller,
+                distribution=distribution, n=n, seed=seed, t_final=t_final,
+                save_tips=save_tips, simulate_kwargs=simulate_kwargs, max_steps=max_steps,
+                batch_max_steps=batch_max_steps, devices=devices, size=size)
 
-    mesh = Mesh(np.asarray(devices), (_BATCH,))
-    params, static = eqx.partition((robot, maneuver, controller, distribution), eqx.is_array)
-    batch_sharding = NamedSharding(mesh, PartitionSpec(_BATCH))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    params_dev = jax.tree.map(lambda x: _global_array(np.asarray(x), replicated), params)
-    seed_host = np.asarray(seed, dtype=np.uint32)
 
-    def indices_of(c):
-        idx = np.arange(c * size, (c + 1) * size)
-        return np.minimum(idx, n - 1).astype(np.int32)  # pad by repeating the last index
+def _cached(key, build):
+    """``_COMPILED[key]``, built by ``build()`` on a miss (``key = None``: never cached)."""
+    program = _COMPILED.get(key) if key is not None else None
+    if program is None:
+        program = build()
+        if key is not None:
+            _COMPILED[key] = program
+            while len(_COMPILED) > _CACHE_SIZE:
+                _COMPILED.pop(next(iter(_COMPILED)))
+    return program
 
-    from tqdm.auto import tqdm
 
-    bar = tqdm(total=n, unit="maneuvers", disable=not progress, dynamic_ncols=True,
-               smoothing=0.3)
-    bar.set_description("compiling")
-    t0, c0 = time.perf_counter(), time.process_time()
-    batch_kwargs = dict(simulate_kwargs, max_steps=batch_max_steps)
-    draw_fn = _make_prepare_fn(static)
+def _compile(job: _Job):
+    """The draw and the chunk program of ``job``, compiled (or from ``_COMPILED``).
 
-    def compile_draw():
-        return draw_fn.lower(indices_of(0), seed_host, params).compile()
+    The two compile one after the other: XLA already compiles the simulation on
+    every core of a small CPU, and a second compile beside it only competes for them.
+    """
+    batch_kwargs = dict(job.simulate_kwargs, max_steps=job.batch_max_steps)
+    key = job.cache_key(batch_kwargs, job.devices, job.size)
+    return _cached(key, lambda: (
+        job.draw_fn.lower(job.indices(0), job.seed_host, job.params).compile(),
+        job.compile_sim(batch_kwargs, job.mesh, job.size)))
 
-    def compile_sim(kwargs, mesh_, sharding, batch):
-        def spec(x):
-            return jax.ShapeDtypeStruct((batch,) + x.shape[1:], x.dtype, sharding=sharding)
 
-        drawn0 = jax.eval_shape(draw_fn, indices_of(0), seed_host, params)
-        fn = _make_chunk_fn(static, t_final, save_tips, kwargs, mesh_)
-        replicated_ = NamedSharding(mesh_, PartitionSpec())
-        params_ = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
-                                                              sharding=replicated_), params)
-        return fn.lower(*jax.tree.map(spec, drawn0[1:]), params_).compile()
+def _run_chunks(job: _Job, draw, sim, bar):
+    """Every chunk through the draw and the simulation, each fetched while the next runs.
 
-    def cached(key, build):
-        program = _COMPILED.get(key) if key is not None else None
-        if program is None:
-            program = build()
-            if key is not None:
-                _COMPILED[key] = program
-                while len(_COMPILED) > _CACHE_SIZE:
-                    _COMPILED.pop(next(iter(_COMPILED)))
-        return program
-
-    # The two programs compile one after the other: XLA already compiles the
-    # simulation on both cores of a small CPU, and compiling the draw beside it in a
-    # thread made the pair slower (29.7 s wall against 24.0-29.7 s, paper robot).
-    cache_key = _cache_key(static, params, t_final, save_tips, batch_kwargs, devices, size)
-    draw, sim = cached(cache_key, lambda: (
-        compile_draw(), compile_sim(batch_kwargs, mesh, batch_sharding, size)))
-    compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    bar.set_description("simulating")
-    bar.reset(total=n)  # the rate and ETA count from here, not from the compile
-
-    outputs = []
-    t1, c1 = time.perf_counter(), time.process_time()
-    pending = None
-
-    stragglers = []  # (index, inputs of the sample, leading axis 1) out of step budget
+    Returns the per-chunk host outputs ``(drawn, metrics, status, num_steps, tips, ts)``,
+    the stragglers ``(index, inputs with a leading axis of 1)`` (samples that ran out of
+    the step budget) and the layout of a chunk (``[device id, samples]`` per shard).
+    """
+    batch_sharding = NamedSharding(job.mesh, PartitionSpec(_BATCH))
+    replicated = NamedSharding(job.mesh, PartitionSpec())
+    params_dev = jax.tree.map(lambda x: _global_array(np.asarray(x), replicated), job.params)
+    outputs, stragglers = [], []
 
     def fetch(pending):
         c, drawn, inputs, out, count = pending
         metrics, status, num_steps, tips, ts = _to_host(out)
         outputs.append((drawn, metrics, status, num_steps, tips, ts))
-        if batch_max_steps < max_steps:
+        if job.batch_max_steps < job.max_steps:
             for i in np.flatnonzero(np.asarray(status)[:count] == Status.MAX_STEPS):
-                stragglers.append((c * size + int(i),
+                stragglers.append((c * job.size + int(i),
                                    jax.tree.map(lambda x, i=i: x[i:i + 1], inputs)))
         bar.update(count)
 
-    for c in range(n_chunks):
+    pending = None
+    for c in range(job.n_chunks):
         # The draw runs on this process's default device (every process draws the same
         # chunk: the samples depend on (seed, index) only); the simulation is spread
         # over the mesh.
-        drawn, code, safe, gains = jax.device_get(draw(indices_of(c), seed_host, params))
+        drawn, code, safe, gains = jax.device_get(draw(job.indices(c), job.seed_host,
+                                                       job.params))
         inputs = (code, safe, gains)
         placed = jax.tree.map(lambda x: _global_array(np.asarray(x), batch_sharding), inputs)
         if c == 0:  # how a chunk is laid out: (device id, samples) per shard
@@ -833,57 +907,55 @@ def monte_carlo(
         out = sim(*placed, params_dev)
         if pending is not None:  # fetch the previous chunk while this one runs
             fetch(pending)
-        pending = (c, drawn, inputs, out, min(size, n - c * size))
+        pending = (c, drawn, inputs, out, min(job.size, job.n - c * job.size))
     fetch(pending)
-    run_s, run_cpu_s = time.perf_counter() - t1, time.process_time() - c1
-    bar.close()
+    return outputs, stragglers, layout
 
-    merged = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outputs)
+
+def _rerun_stragglers(job: _Job, stragglers, merged, progress: bool) -> None:
+    """Simulate each straggler alone with the full ``max_steps``; write it into ``merged``.
+
+    They run on one device of this process (with several hosts, each host re-runs
+    them: its inputs are the same).
+    """
+    if not stragglers:
+        return
+    from tqdm.auto import tqdm
+
+    _, metrics, status, num_steps, tips, _ = merged
+    local = [d for d in job.devices if d.process_index == jax.process_index()][:1]
+    local = local or jax.local_devices()[:1]
+    alone = Mesh(np.asarray(local), (_BATCH,))
+    alone_sharding = NamedSharding(alone, PartitionSpec(_BATCH))
+    alone_kwargs = dict(job.simulate_kwargs, max_steps=job.max_steps)
+    sim1 = _cached(job.cache_key(alone_kwargs, local, 1),
+                   lambda: job.compile_sim(alone_kwargs, alone, 1))
+    params1 = jax.tree.map(
+        lambda x: _global_array(np.asarray(x), NamedSharding(alone, PartitionSpec())),
+        job.params)
+    for index, inputs in tqdm(stragglers, desc="re-running alone", unit="maneuvers",
+                              disable=not progress, dynamic_ncols=True):
+        out = jax.device_get(sim1(*jax.tree.map(
+            lambda x: _global_array(np.asarray(x), alone_sharding), inputs), params1))
+        for merged_leaves, new in ((metrics, out[0]), (status, out[1]),
+                                   (num_steps, out[2]), (tips, out[3])):
+            jax.tree.map(lambda a, b: a.__setitem__(index, b[0]), merged_leaves, new)
+
+
+def _result(job: _Job, merged, layout, timing: dict) -> MonteCarloResult:
+    """The :class:`MonteCarloResult` of the merged outputs, with its summary."""
     drawn, metrics, status, num_steps, tips, ts = merged
-
-    # The stragglers, one at a time with the full step limit, on a device of this
-    # process (with several hosts, each host re-runs them: its inputs are the same).
-    t2 = time.perf_counter()
-    if stragglers:
-        local = [d for d in devices if d.process_index == jax.process_index()][:1]
-        local = local or jax.local_devices()[:1]
-        alone = Mesh(np.asarray(local), (_BATCH,))
-        alone_sharding = NamedSharding(alone, PartitionSpec(_BATCH))
-        alone_kwargs = dict(simulate_kwargs, max_steps=max_steps)
-        key = _cache_key(static, params, t_final, save_tips, alone_kwargs, local, 1)
-        sim1 = cached(key, lambda: compile_sim(alone_kwargs, alone, alone_sharding, 1))
-        params1 = jax.tree.map(
-            lambda x: _global_array(np.asarray(x), NamedSharding(alone, PartitionSpec())),
-            params)
-        for index, inputs in tqdm(stragglers, desc="re-running alone", unit="maneuvers",
-                                  disable=not progress, dynamic_ncols=True):
-            out = jax.device_get(sim1(*jax.tree.map(
-                lambda x: _global_array(np.asarray(x), alone_sharding), inputs), params1))
-            for merged_leaves, new in ((metrics, out[0]), (status, out[1]),
-                                       (num_steps, out[2]), (tips, out[3])):
-                jax.tree.map(lambda a, b: a.__setitem__(index, b[0]), merged_leaves, new)
-    rerun_s = time.perf_counter() - t2
     status = np.asarray(status, dtype=np.int32)
     reasons = tuple(status_message(s) for s in status)
-    summary = summarize(metrics, status, reasons, robot)
+    summary = summarize(metrics, status, reasons, job.robot)
     summary.update(
-        seed=seed,
-        t_final=t_final,
-        chunk=size,
-        devices=[str(d) for d in devices],
+        seed=job.seed,
+        t_final=job.t_final,
+        chunk=job.size,
+        devices=[str(d) for d in job.devices],
         sharding=layout,
-        timing={
-            "compile_s": compile_s,
-            "compile_cpu_s": compile_cpu_s,
-            "run_s": run_s,
-            "run_cpu_s": run_cpu_s,
-            "maneuvers_per_s": n / (run_s + rerun_s) if run_s + rerun_s > 0 else None,
-            "batch_max_steps": batch_max_steps,
-            "n_rerun": len(stragglers),
-            "rerun_s": rerun_s,
-            "num_steps_mean": float(np.mean(num_steps)),
-            "num_steps_max": int(np.max(num_steps)),
-        },
+        timing=dict(timing, num_steps_mean=float(np.mean(num_steps)),
+                    num_steps_max=int(np.max(num_steps))),
     )
     return MonteCarloResult(
         samples=drawn,
@@ -893,8 +965,8 @@ def monte_carlo(
         num_steps=np.asarray(num_steps),
         ts=np.asarray(ts[0]),
         tip_deflection=None if tips is None else np.asarray(tips),
-        robot=robot,
-        maneuver=maneuver,
-        seed=seed,
+        robot=job.robot,
+        maneuver=job.maneuver,
+        seed=job.seed,
         summary=summary,
     )

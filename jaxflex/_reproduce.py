@@ -22,9 +22,7 @@ folder, live in the plotting layer (``jaxflex/plot/_reproduce.py``).
 from __future__ import annotations
 
 import math
-import tempfile
 import time
-from pathlib import Path
 from typing import ClassVar
 
 import equinox as eqx
@@ -32,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_int, check_number
 from ._controllers import AbstractController, PaperController
 from ._controllers import paper_controller as _paper_controller
 from ._custom_types import Array, Float, Int
@@ -125,31 +124,9 @@ def _paper_gains(robot, maneuver, laws):
 def _check_run_args(t_final, n_save, t_switch=T_SWITCH) -> None:
     """``ValueError`` naming the argument unless ``0 < t_switch < t_final`` and
     ``n_save >= 2``."""
-    def number(x):
-        return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
-
-    if not (number(t_switch) and math.isfinite(t_switch) and t_switch > 0):
-        raise ValueError(f"t_switch = {t_switch!r}; expected a positive number of seconds")
-    if not (number(t_final) and math.isfinite(t_final) and t_final > t_switch):
-        raise ValueError(
-            f"t_final = {t_final!r} s; expected a number of seconds above t_switch = "
-            f"{t_switch} s"
-        )
-    if not isinstance(n_save, (int, np.integer)) or isinstance(n_save, bool) or n_save < 2:
-        raise ValueError(f"n_save = {n_save!r}; expected an integer >= 2")
-
-
-def _check_out_dir(out_dir) -> Path:
-    """Create ``out_dir`` and prove it writable; ``ValueError`` (one line) otherwise."""
-    path = Path(out_dir).expanduser()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".jaxflex-write-test-"):
-            pass
-    except OSError as err:
-        reason = err.strerror or type(err).__name__
-        raise ValueError(f"out_dir = '{path}' is not a writable folder ({reason})") from None
-    return path
+    t_switch = check_number("t_switch", t_switch, 0.0, low_open=True, note="s")
+    check_number("t_final", t_final, t_switch, low_open=True, note="s, after t_switch")
+    check_int("n_save", n_save, 2)
 
 
 def run_experiments(

@@ -13,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import _show, check_finite, check_positive, is_concrete
+from ._checks import check_finite, check_int, check_positive, check_shape, is_concrete, show
 from ._custom_types import Array, Float
 
 _KINDS = ("point", "patch")
@@ -176,11 +176,8 @@ class Robot(eqx.Module):
         Raises:
             ValueError: a field has the wrong shape or an invalid value.
         """
-        if not isinstance(n_links, (int, np.integer)) or n_links < 1:
-            raise ValueError(f"n_links = {n_links!r}; expected an integer >= 1")
-        if not isinstance(n_modes, (int, np.integer)) or n_modes < 0:
-            raise ValueError(f"n_modes = {n_modes!r}; expected an integer >= 0")
-        n_links, n_modes = int(n_links), int(n_modes)
+        n_links = check_int("n_links", n_links, 1)
+        n_modes = check_int("n_modes", n_modes, 0)
 
         def per_link(name, value):
             arr = np.asarray(value, dtype=np.float64)
@@ -194,8 +191,7 @@ class Robot(eqx.Module):
 
         lengths = per_link("link_length", link_length)
         size = np.asarray(platform_size, dtype=np.float64)
-        if size.shape != (2,):
-            raise ValueError(f"platform_size has shape {size.shape}; expected (2,)")
+        check_shape("platform_size", size, (2,))
         check_positive("platform_size", size)
         check_positive("platform_mass", platform_mass)
         if platform_inertia is None:
@@ -271,17 +267,12 @@ def validate_robot(robot: Robot) -> None:
     Values are checked only when concrete (outside jit); shapes always.
     """
     n_links = robot.n_links
-    for name in ("platform_mass", "platform_inertia", "payload_mass"):
-        if np.ndim(getattr(robot, name)) != 0:
-            raise ValueError(f"{name} has shape {np.shape(getattr(robot, name))}; expected ()")
-    for name in ("platform_size", "shoulder"):
-        if np.shape(getattr(robot, name)) != (2,):
-            raise ValueError(f"{name} has shape {np.shape(getattr(robot, name))}; expected (2,)")
-    for name in ("link_mass", "link_length", "EI", "hub_mass", "damping_ratio"):
-        if np.shape(getattr(robot, name)) != (n_links,):
-            raise ValueError(
-                f"{name} has shape {np.shape(getattr(robot, name))}; expected ({n_links},)"
-            )
+    for names, shape in ((("platform_mass", "platform_inertia", "payload_mass"), ()),
+                         (("platform_size", "shoulder"), (2,)),
+                         (("link_mass", "link_length", "EI", "hub_mass", "damping_ratio"),
+                          (n_links,))):
+        for name in names:
+            check_shape(name, getattr(robot, name), shape)
     s = len(robot.actuator_link)
     if len(robot.actuator_kind) != s or np.shape(robot.actuator_start) != (s,) or np.shape(
         robot.actuator_end
@@ -293,8 +284,7 @@ def validate_robot(robot: Robot) -> None:
     for k, kind in enumerate(robot.actuator_kind):
         if kind not in _KINDS:
             raise ValueError(f"actuator_kind[{k}] = {kind!r}; expected one of {_KINDS}")
-    if robot.n_modes < 0:
-        raise ValueError(f"n_modes = {robot.n_modes}; expected >= 0")
+    check_int("n_modes", robot.n_modes, 0)
 
     check_positive("platform_mass", robot.platform_mass)
     check_positive("platform_inertia", robot.platform_inertia)
@@ -323,16 +313,16 @@ def validate_robot(robot: Robot) -> None:
         for name, value in (("actuator_end", end[k]), ("actuator_start", start[k])):
             if not 0.0 <= value <= length:
                 raise ValueError(
-                    f"{name}[{k}] = {_show(value)} m is outside link {link} "
-                    f"(expected 0 <= station <= l = {_show(length)} m)"
+                    f"{name}[{k}] = {show(value)} m is outside link {link} "
+                    f"(expected 0 <= station <= l = {show(length)} m)"
                 )
         if kind == "patch" and not start[k] < end[k]:
             raise ValueError(
-                f"patch actuator {k}: actuator_start = {_show(start[k])} m must be < "
-                f"actuator_end = {_show(end[k])} m"
+                f"patch actuator {k}: actuator_start = {show(start[k])} m must be < "
+                f"actuator_end = {show(end[k])} m"
             )
         if kind == "point" and start[k] != end[k]:
             raise ValueError(
-                f"point actuator {k}: actuator_start = {_show(start[k])} m must equal "
-                f"actuator_end = {_show(end[k])} m (a point torquer has one station)"
+                f"point actuator {k}: actuator_start = {show(start[k])} m must equal "
+                f"actuator_end = {show(end[k])} m (a point torquer has one station)"
             )

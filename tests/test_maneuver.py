@@ -65,7 +65,7 @@ def test_reference_is_the_quintic_over_tau(tau):
 
 @pytest.mark.parametrize("bad", [float("nan"), [0.2, float("inf")], "half", None])
 def test_s_curve_rejects_bad_input(bad):
-    with pytest.raises(ValueError, match=r"^s = .*(non-finite|expected a real number)"):
+    with pytest.raises(ValueError, match=r"^s = .*; expected a finite real number"):
         jf.s_curve(bad)
 
 

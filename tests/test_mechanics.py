@@ -145,14 +145,14 @@ def test_mode_shapes_up_to_six():
         (lambda: jf.cantilever_roots(2.0), r"^n_modes = 2\.0; expected an integer"),
         (lambda: jf.cantilever_roots([2]), r"^n_modes = \[2\]; expected an integer"),
         (lambda: jf.mode_shape(0.5, 1.0, -2), r"^n_modes = -2; expected"),
-        (lambda: jf.mode_shape(0.5, -1.0, 2), r"^length = -1\.0 must be strictly positive"),
-        (lambda: jf.mode_slope(0.5, 0.0, 2), r"^length = 0\.0 must be strictly positive"),
-        (lambda: jf.mode_curvature(0.5, np.inf, 2), r"^length = inf contains a non-finite"),
+        (lambda: jf.mode_shape(0.5, -1.0, 2), r"^length = -1\.0; expected a finite number > 0 \(m\)"),
+        (lambda: jf.mode_slope(0.5, 0.0, 2), r"^length = 0\.0; expected a finite number > 0 \(m\)"),
+        (lambda: jf.mode_curvature(0.5, np.inf, 2), r"^length = inf; expected a finite number$"),
         (lambda: jf.mode_curvature(0.5, [1.0, 2.0], 2), r"^length has shape \(2,\); expected"),
         (lambda: jf.mode_shape([0.2, 1.5], 1.0, 2),
          r"^xi = \[0\.2 1\.5\] m is outside the link; expected 0 <= xi <= length = 1\.0"),
         (lambda: jf.mode_slope(-0.1, 1.0, 2), r"^xi = -0\.1 m is outside the link"),
-        (lambda: jf.mode_curvature(np.nan, 1.0, 2), r"^xi = nan contains a non-finite"),
+        (lambda: jf.mode_curvature(np.nan, 1.0, 2), r"^xi = nan; expected a finite number$"),
     ],
 )
 def test_bad_mode_arguments_raise(call, match):

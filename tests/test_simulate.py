@@ -195,11 +195,11 @@ def test_trajectory_metrics_rejects_bad_input(setup, switched):
     cases = [
         ((maneuver, maneuver, traj), r"^robot is a Maneuver; expected a jaxflex\.Robot"),
         ((robot, traj, traj), r"^maneuver is a Trajectory; expected a jaxflex\.Maneuver"),
-        ((robot, maneuver, traj.z), r"^traj is a \w*Array\w*; expected a jaxflex\.Trajectory"),
+        ((robot, maneuver, traj.z), r"^traj is an? \w*Array\w*; expected a jaxflex\.Trajectory"),
         ((robot, maneuver, batch), r"^traj\.ts has shape \(2, 11\); expected \(T,\).*vmap"),
-        ((one_link, maneuver, traj), r"^traj\.z has shape \(11, 9\), expected \(11, 6\)"),
+        ((one_link, maneuver, traj), r"^traj\.z has shape \(11, 9\); expected \(11, 6\)"),
         ((robot, jf.Maneuver(np.zeros(4), np.zeros(4)), traj),
-         r"^maneuver\.y0 has shape \(4,\), expected \(5,\)"),
+         r"^maneuver\.y0 has shape \(4,\); expected \(5,\)"),
     ]
     for args, match in cases:
         with pytest.raises(ValueError, match=match):

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 
-from ._main import STABILIZERS, finite_float, int_in_range
+from ._main import STABILIZERS, check_t_switch, finite_float, int_in_range
 
 _VIEWS = ("both", "maneuver", "robot")
 
@@ -79,11 +78,7 @@ def _check(args) -> None:
 
     # Every value is range-checked by its argparse type (jaxflex/cli/_main.py); what is left
     # here relates options to each other or to the machine.
-    if args.stabilizer not in ("none", "composite_only") and not (
-        math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
-    ):
-        raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
-                         f"--t-final = {args.t_final} s")
+    check_t_switch(args)
     width, height = _FIGSIZE["both" if args.view == "both" else "single"]
     pixels = round(width * args.dpi) * round(height * args.dpi)
     if pixels > MAX_FRAME_PIXELS:

@@ -19,6 +19,10 @@ import importlib
 import math
 import re
 import sys
+from pathlib import Path
+
+from .._checks import check_out_dir, expected_int, expected_number
+from .._controllers import STABILIZERS as _STABILIZERS
 
 # ``tune``'s command lives beside the tuner; the others in this subpackage.
 _COMMANDS = {
@@ -29,10 +33,8 @@ _COMMANDS = {
 }
 
 
-#: The stabilizers the subcommands offer: :data:`jaxflex.STABILIZERS`, spelled out so
-#: that ``--help`` and a refused value need no JAX import (tests/test_cli.py checks that
-#: the two agree).
-STABILIZERS = ("none", "composite", "composite_only", "decoupled", "velocity")
+#: The stabilizers the subcommands offer: :data:`jaxflex.STABILIZERS`.
+STABILIZERS = _STABILIZERS
 
 
 class UsageError(Exception):
@@ -56,10 +58,10 @@ def int_in_range(low: int, high: int):
         except ValueError:
             value = None
         if value is None or not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"{text}: expected an integer in [{low}, {high}]")
+            raise argparse.ArgumentTypeError(f"{text}: expected {expected_int(low, high)}")
         return value
 
-    parse.__name__ = f"integer in [{low}, {high}]"
+    parse.__name__ = expected_int(low, high).removeprefix("an ")
     return parse
 
 
@@ -75,12 +77,7 @@ def finite_float(low: float = -math.inf, high: float = math.inf, *, low_open: bo
     is a positive number). Anything else (not a number, NaN, inf, out of range) is
     refused as ``VALUE: expected a finite number ...``.
     """
-    parts = []
-    if low > -math.inf:
-        parts.append(f"{'>' if low_open else '>='} {low:g}")
-    if high < math.inf:
-        parts.append(f"{'<' if high_open else '<='} {high:g}")
-    expected = "a finite number" + (" " + " and ".join(parts) if parts else "")
+    expected = expected_number(low, high, low_open=low_open, high_open=high_open)
 
     def parse(text: str) -> float:
         try:
@@ -95,6 +92,23 @@ def finite_float(low: float = -math.inf, high: float = math.inf, *, low_open: bo
 
     parse.__name__ = expected
     return parse
+
+
+def check_t_switch(args) -> None:
+    """``UsageError`` unless a switched ``--stabilizer`` switches inside ``[0, --t-final]``."""
+    if args.stabilizer not in ("none", "composite_only") and not (
+        math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
+    ):
+        raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
+                         f"--t-final = {args.t_final} s")
+
+
+def out_dir(flag: str, path) -> Path:
+    """The folder ``path`` of option ``flag``, created and proved writable (``UsageError``)."""
+    try:
+        return check_out_dir(flag, path)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
 
 
 class _Parser(argparse.ArgumentParser):

@@ -9,11 +9,9 @@ used) and the PNG plots ``histograms.png``, ``tip_envelope.png``, ``scatter.png`
 from __future__ import annotations
 
 import json
-import math
 import sys
-from pathlib import Path
 
-from ._main import STABILIZERS, finite_float, int_in_range, seed
+from ._main import STABILIZERS, check_t_switch, finite_float, int_in_range, out_dir, seed
 
 # Bounds of the options (jaxflex.monte_carlo checks n and n_save against the same
 # limits, and n * n_save against the memory available, before compiling).
@@ -76,24 +74,10 @@ def add_parser(subparsers):
 
 
 def _check(args):
-    from ._main import UsageError
-
     # Every value is range-checked by its argparse type (jaxflex/cli/_main.py); what is left
     # here relates options to each other or to the machine.
-    if args.stabilizer not in ("none", "composite_only") and not (
-        math.isfinite(args.t_switch) and 0 <= args.t_switch <= args.t_final
-    ):
-        raise UsageError(f"--t-switch = {args.t_switch} s; expected 0 <= t_switch <= "
-                         f"--t-final = {args.t_final} s")
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".jaxflex_write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise UsageError(f"--out = {str(out)!r} is not a writable folder ({err.strerror})")
-    return out
+    check_t_switch(args)
+    return out_dir("--out", args.out)
 
 
 def run(args) -> int:

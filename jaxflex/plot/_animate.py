@@ -21,11 +21,13 @@ This module imports the library; the library never imports it.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
 import numpy as np
 
+from .._checks import check_int, check_number, fail
 from ._geometry import check_z as _check_z
 from ._geometry import nice_factor as _nice_factor
 from ._geometry import robot_geometry
@@ -281,6 +283,40 @@ def animate(
             ``path`` with another suffix or in a missing folder, ``.mp4`` without
             ffmpeg.
     """
+    ts, Z, target = _check_animate_args(trajectory, robot, fps, every, max_frames,
+                                        magnification, view, dpi, path)
+    frames = _frames(trajectory, robot, ts, Z, every, max_frames, magnification, reference)
+    views = ("maneuver", "robot") if view == "both" else (view,)
+    if figsize is None:
+        figsize = (10.4, 5.4) if view == "both" else (6.0, 6.0)
+    fig, update = _figure(frames, robot, views, figsize, dpi, title)
+
+    # Place everything once, then freeze the layout: frames must not move the axes.
+    update(0)
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+
+    from matplotlib import animation
+
+    GifWriter, RobotAnimation = _writer_classes()
+    n_frames = len(frames.idx)
+    result = RobotAnimation(fig, update, n_frames, _blitter(fig, update, n_frames),
+                            interval=1000.0 / fps, blit=True, repeat=True)
+    if target is not None:
+        out, suffix = target
+        writer = GifWriter(fps=fps) if suffix == ".gif" else animation.FFMpegWriter(fps=fps)
+        result.save(str(out), writer=writer, progress_callback=progress)
+    return result
+
+
+# The steps of animate: the checks (_check_animate_args), the geometry of every frame
+# (_frames), the figure and its per-frame update (_figure, _draw_view) and the blitted
+# rendering (_blitter).
+
+
+def _check_animate_args(trajectory, robot, fps, every, max_frames, magnification, view, dpi,
+                        path):
+    """``(ts, Z, target)`` of a checked :func:`animate` call; ``ValueError`` otherwise."""
     ts = _np(trajectory.ts)
     if ts.ndim != 1:
         raise ValueError(
@@ -290,32 +326,38 @@ def animate(
     Z = _check_z(robot, trajectory.z, "trajectory.z")
     if Z.shape[0] != ts.shape[0]:
         raise ValueError(f"trajectory.z has {Z.shape[0]} rows; expected {ts.shape[0]} (ts)")
-
-    def is_int(x):
-        return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-
-    def is_num(x):
-        return isinstance(x, (int, float, np.number)) and not isinstance(x, bool)
-
-    if not (is_num(fps) and np.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps = {fps!r}; expected a positive number of frames per second")
-    if not (is_int(every) and every >= 1):
-        raise ValueError(f"every = {every!r}; expected an integer >= 1")
-    if not (is_int(max_frames) and max_frames >= 1):
-        raise ValueError(f"max_frames = {max_frames!r}; expected an integer >= 1")
-    if magnification is not None and not (
-        is_num(magnification) and np.isfinite(magnification) and magnification >= 0
-    ):
-        raise ValueError(f"magnification = {magnification!r}; expected a finite number >= 0")
+    check_number("fps", fps, 0, low_open=True, note="frames per second")
+    check_int("every", every, 1)
+    check_int("max_frames", max_frames, 1)
+    if magnification is not None:
+        check_number("magnification", magnification, 0)
     if view not in VIEWS:
-        raise ValueError(f"view = {view!r}; expected one of {VIEWS}")
-    if not (is_num(dpi) and np.isfinite(dpi) and dpi > 0):
-        raise ValueError(f"dpi = {dpi!r}; expected a positive number")
-    target = _check_path(path)
+        fail("view", view, f"one of {VIEWS}")
+    check_number("dpi", dpi, 0, low_open=True, note="dots per inch")
+    return ts, Z, _check_path(path)
 
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon
 
+@dataclasses.dataclass
+class _Frames:
+    """The drawn geometry of every frame of an animation (NumPy arrays, m)."""
+
+    ts: np.ndarray  # saved times, s (T,)
+    Z: np.ndarray  # saved coordinates (T, n)
+    idx: np.ndarray  # the saved time of each frame (F,)
+    k: float  # the deflection factor
+    platform: np.ndarray  # platform outline per frame (F, 4, 2)
+    links: np.ndarray  # drawn links per frame (F, N, points, 2)
+    tip_path: np.ndarray  # the true end-effector path over the whole run (T, 2)
+    base: np.ndarray  # platform centre of each frame (F, 2)
+    t_switch: float  # NaN for a single-phase law
+    Y_ref: np.ndarray | None = None  # reference outputs (T, p); None without reference
+    ref_platform: np.ndarray | None = None
+    ref_links: np.ndarray | None = None
+    ref_tip_path: np.ndarray | None = None
+
+
+def _frames(trajectory, robot, ts, Z, every, max_frames, magnification, reference) -> _Frames:
+    """The geometry of every frame, with the automatic factor when ``magnification`` is None."""
     idx = _frame_indices(ts.size, int(every), int(max_frames))
     finite = np.all(np.isfinite(Z[idx]), axis=1)
     if not finite.any():
@@ -328,29 +370,36 @@ def animate(
     k = float(magnification)
     platform, links, _ = robot_geometry(robot, Z[idx], k)
     _, true_links, _ = robot_geometry(robot, Z, 1.0, points=2)
-    tip_path = true_links[:, -1, -1]  # the true end-effector path over the whole run
-    base = Z[idx, :2]  # platform centre of each frame
+    frames = _Frames(ts=ts, Z=Z, idx=idx, k=k, platform=platform, links=links,
+                     tip_path=true_links[:, -1, -1], base=Z[idx, :2],
+                     t_switch=float(np.asarray(getattr(trajectory, "t_switch", np.nan))))
     if reference:
-        Y_ref = _np(trajectory.y_ref)
-        ref_platform, ref_links, _ = robot_geometry(robot, _rigid(robot, Y_ref[idx]), 0.0)
-        _, ref_all, _ = robot_geometry(robot, _rigid(robot, Y_ref), 0.0, points=2)
-        ref_tip_path = ref_all[:, -1, -1]
-    t_switch = float(np.asarray(getattr(trajectory, "t_switch", np.nan)))
-    N = robot.n_links
+        frames.Y_ref = _np(trajectory.y_ref)
+        frames.ref_platform, frames.ref_links, _ = robot_geometry(
+            robot, _rigid(robot, frames.Y_ref[idx]), 0.0)
+        _, ref_all, _ = robot_geometry(robot, _rigid(robot, frames.Y_ref), 0.0, points=2)
+        frames.ref_tip_path = ref_all[:, -1, -1]
+    return frames
 
-    def finite_rows(a):
-        a = a.reshape(-1, 2)
-        return a[np.all(np.isfinite(a), axis=1)]
 
-    def square(cloud, pad):
-        lo, hi = cloud.min(axis=0), cloud.max(axis=0)
-        half = 0.5 * max(hi[0] - lo[0], hi[1] - lo[1]) + pad
-        mid = 0.5 * (lo + hi)
-        return (mid[0] - half, mid[0] + half), (mid[1] - half, mid[1] + half)
+def _finite_rows(a):
+    a = a.reshape(-1, 2)
+    return a[np.all(np.isfinite(a), axis=1)]
 
-    views = ("maneuver", "robot") if view == "both" else (view,)
-    if figsize is None:
-        figsize = (10.4, 5.4) if view == "both" else (6.0, 6.0)
+
+def _square(cloud, pad):
+    """Equal x and y limits around the points ``cloud`` (K, 2), ``pad`` m beyond them."""
+    lo, hi = cloud.min(axis=0), cloud.max(axis=0)
+    half = 0.5 * max(hi[0] - lo[0], hi[1] - lo[1]) + pad
+    mid = 0.5 * (lo + hi)
+    return (mid[0] - half, mid[0] + half), (mid[1] - half, mid[1] + half)
+
+
+def _figure(fr: _Frames, robot, views, figsize, dpi, title):
+    """The figure with one axes per view, and ``update(f)``: draw frame ``f``, return the
+    animated artists."""
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, len(views), figsize=figsize, dpi=dpi, layout="constrained",
                              squeeze=False)
     fig.suptitle(title if title is not None else robot.label, fontsize="medium")
@@ -361,106 +410,121 @@ def animate(
         animated.append(artist)
         return artist
 
-    updaters = []
-    for ax, kind in zip(axes[0], views):
-        relative = kind == "robot"
-        if relative:
-            rel = [platform - base[:, None], links - base[:, None, None]]
-            if reference:
-                rel += [ref_platform - base[:, None], ref_links - base[:, None, None]]
-            xlim, ylim = square(np.concatenate([finite_rows(r) for r in rel]), 0.25)
-            ax.set_xlabel("x − x0(t), m")
-            ax.set_ylabel("y − y0(t), m")
-            ax.set_title("close-up, moving with the platform", fontsize="small")
-        else:
-            clouds = [platform, links, tip_path]
-            if reference:
-                clouds += [ref_platform, ref_links, ref_tip_path, Y_ref[:, :2]]
-            cloud = np.concatenate([finite_rows(c) for c in clouds])
-            span = float(np.ptp(cloud, axis=0).max())
-            xlim, ylim = square(cloud, 0.04 * span + 0.1)
-            ax.set_xlabel("x, m")
-            ax.set_ylabel("y, m")
-            ax.set_title("maneuver, inertial frame", fontsize="small")
-        ax.set_xlim(*xlim)
-        ax.set_ylim(*ylim)
-        ax.set_aspect("equal")
-        ax.grid(True, lw=0.3)
-        ax.text(0.02, 0.98, f"deflection ×{k:g}", transform=ax.transAxes, va="top",
-                ha="left", fontsize="small",
-                bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9))
-        art = {}
-        if reference:
-            style = dict(lw=0.9, color="0.5")
-            if relative:  # the reference paths move in this frame: animated
-                art["ref_base"] = anim(ax.plot([], [], ls="--", **style)[0])
-                art["ref_tip"] = anim(ax.plot([], [], ls=":", **style)[0])
-            else:
-                ax.plot(Y_ref[:, 0], Y_ref[:, 1], ls="--", label="reference path (platform)",
-                        **style)
-                ax.plot(ref_tip_path[:, 0], ref_tip_path[:, 1], ls=":",
-                        label="reference path (end effector)", **style)
-            art["ref_patch"] = anim(ax.add_patch(Polygon(
-                ref_platform[0], closed=True, fill=False, ec="0.6", lw=0.8, ls="--")))
-            art["ref_arm"] = anim(ax.plot([], [], color="0.6", lw=1.0, ls="--",
-                                          label="reference pose (rigid)")[0])
-        art["trail_base"] = anim(ax.plot([], [], color="C0", lw=1.0, alpha=0.7,
-                                         label="platform path")[0])
-        art["trail_tip"] = anim(ax.plot([], [], color="C3", lw=1.0, alpha=0.7,
-                                        label="end effector path")[0])
-        art["patch"] = anim(ax.add_patch(Polygon(platform[0], closed=True, fc="C0",
-                                                 alpha=0.3, ec="C0", lw=1.5)))
-        art["arm"] = anim(ax.plot([], [], color="C0", lw=2.2, solid_capstyle="round",
-                                  label=f"links (deflection ×{k:g})")[0])
-        art["joints"] = anim(ax.plot([], [], "o", color="C0", ms=4)[0])
-        art["effector"] = anim(ax.plot([], [], "s", color="C3", ms=6)[0])
-        if not relative or len(views) == 1:
-            art["stamp"] = anim(ax.text(
-                0.98, 0.98, "", transform=ax.transAxes, va="top", ha="right",
-                fontsize="small", family="monospace",
-                bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9)))
-        if not relative:
-            ax.legend(loc="lower right", fontsize="x-small", framealpha=0.85)
-        updaters.append((art, relative))
+    updaters = [(_draw_view(ax, fr, kind, len(views), anim), kind == "robot")
+                for ax, kind in zip(axes[0], views)]
+    reference = fr.Y_ref is not None
+    N = robot.n_links
 
     def update(f):
-        j = idx[f]
+        j = fr.idx[f]
+        links = fr.links
         for art, relative in updaters:
-            o = base[f] if relative else np.zeros(2)
-            art["patch"].set_xy(platform[f] - o)
+            o = fr.base[f] if relative else np.zeros(2)
+            art["patch"].set_xy(fr.platform[f] - o)
             chain = links[f].reshape(-1, 2) - o
             art["arm"].set_data(chain[:, 0], chain[:, 1])
             art["joints"].set_data(links[f, :, 0, 0] - o[0], links[f, :, 0, 1] - o[1])
             art["effector"].set_data([links[f, -1, -1, 0] - o[0]], [links[f, -1, -1, 1] - o[1]])
-            art["trail_base"].set_data(Z[: j + 1, 0] - o[0], Z[: j + 1, 1] - o[1])
-            art["trail_tip"].set_data(tip_path[: j + 1, 0] - o[0], tip_path[: j + 1, 1] - o[1])
+            art["trail_base"].set_data(fr.Z[: j + 1, 0] - o[0], fr.Z[: j + 1, 1] - o[1])
+            art["trail_tip"].set_data(fr.tip_path[: j + 1, 0] - o[0],
+                                      fr.tip_path[: j + 1, 1] - o[1])
             if reference:
-                art["ref_patch"].set_xy(ref_platform[f] - o)
-                ref = ref_links[f].reshape(N * ref_links.shape[2], 2) - o
+                art["ref_patch"].set_xy(fr.ref_platform[f] - o)
+                ref = fr.ref_links[f].reshape(N * fr.ref_links.shape[2], 2) - o
                 art["ref_arm"].set_data(ref[:, 0], ref[:, 1])
                 if relative:
-                    art["ref_base"].set_data(Y_ref[:, 0] - o[0], Y_ref[:, 1] - o[1])
-                    art["ref_tip"].set_data(ref_tip_path[:, 0] - o[0],
-                                            ref_tip_path[:, 1] - o[1])
+                    art["ref_base"].set_data(fr.Y_ref[:, 0] - o[0], fr.Y_ref[:, 1] - o[1])
+                    art["ref_tip"].set_data(fr.ref_tip_path[:, 0] - o[0],
+                                            fr.ref_tip_path[:, 1] - o[1])
             if "stamp" in art:
-                text = f"t = {ts[j]:6.2f} s"
-                if np.isfinite(t_switch):
-                    text += "\n" + ("inverse control" if ts[j] < t_switch else "stabilizer on")
+                text = f"t = {fr.ts[j]:6.2f} s"
+                if np.isfinite(fr.t_switch):
+                    text += "\n" + ("inverse control" if fr.ts[j] < fr.t_switch
+                                    else "stabilizer on")
                 art["stamp"].set_text(text)
         return animated
 
-    # Place everything once, then freeze the layout: frames must not move the axes.
-    update(0)
-    fig.canvas.draw()
-    fig.set_layout_engine("none")
+    return fig, update
+
+
+def _draw_view(ax, fr: _Frames, kind, n_views, anim) -> dict:
+    """Set up ``ax`` for the view ``kind``: limits, labels, the static reference paths, and
+    the animated artists (made with ``anim``), returned by name."""
+    from matplotlib.patches import Polygon
+
+    relative = kind == "robot"
+    reference = fr.Y_ref is not None
+    k = fr.k
+    if relative:
+        base = fr.base
+        rel = [fr.platform - base[:, None], fr.links - base[:, None, None]]
+        if reference:
+            rel += [fr.ref_platform - base[:, None], fr.ref_links - base[:, None, None]]
+        xlim, ylim = _square(np.concatenate([_finite_rows(r) for r in rel]), 0.25)
+        ax.set_xlabel("x − x0(t), m")
+        ax.set_ylabel("y − y0(t), m")
+        ax.set_title("close-up, moving with the platform", fontsize="small")
+    else:
+        clouds = [fr.platform, fr.links, fr.tip_path]
+        if reference:
+            clouds += [fr.ref_platform, fr.ref_links, fr.ref_tip_path, fr.Y_ref[:, :2]]
+        cloud = np.concatenate([_finite_rows(c) for c in clouds])
+        span = float(np.ptp(cloud, axis=0).max())
+        xlim, ylim = _square(cloud, 0.04 * span + 0.1)
+        ax.set_xlabel("x, m")
+        ax.set_ylabel("y, m")
+        ax.set_title("maneuver, inertial frame", fontsize="small")
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.grid(True, lw=0.3)
+    ax.text(0.02, 0.98, f"deflection ×{k:g}", transform=ax.transAxes, va="top",
+            ha="left", fontsize="small",
+            bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9))
+    art = {}
+    if reference:
+        style = dict(lw=0.9, color="0.5")
+        if relative:  # the reference paths move in this frame: animated
+            art["ref_base"] = anim(ax.plot([], [], ls="--", **style)[0])
+            art["ref_tip"] = anim(ax.plot([], [], ls=":", **style)[0])
+        else:
+            ax.plot(fr.Y_ref[:, 0], fr.Y_ref[:, 1], ls="--", label="reference path (platform)",
+                    **style)
+            ax.plot(fr.ref_tip_path[:, 0], fr.ref_tip_path[:, 1], ls=":",
+                    label="reference path (end effector)", **style)
+        art["ref_patch"] = anim(ax.add_patch(Polygon(
+            fr.ref_platform[0], closed=True, fill=False, ec="0.6", lw=0.8, ls="--")))
+        art["ref_arm"] = anim(ax.plot([], [], color="0.6", lw=1.0, ls="--",
+                                      label="reference pose (rigid)")[0])
+    art["trail_base"] = anim(ax.plot([], [], color="C0", lw=1.0, alpha=0.7,
+                                     label="platform path")[0])
+    art["trail_tip"] = anim(ax.plot([], [], color="C3", lw=1.0, alpha=0.7,
+                                    label="end effector path")[0])
+    art["patch"] = anim(ax.add_patch(Polygon(fr.platform[0], closed=True, fc="C0",
+                                             alpha=0.3, ec="C0", lw=1.5)))
+    art["arm"] = anim(ax.plot([], [], color="C0", lw=2.2, solid_capstyle="round",
+                              label=f"links (deflection ×{k:g})")[0])
+    art["joints"] = anim(ax.plot([], [], "o", color="C0", ms=4)[0])
+    art["effector"] = anim(ax.plot([], [], "s", color="C3", ms=6)[0])
+    if not relative or n_views == 1:
+        art["stamp"] = anim(ax.text(
+            0.98, 0.98, "", transform=ax.transAxes, va="top", ha="right",
+            fontsize="small", family="monospace",
+            bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9)))
+    if not relative:
+        ax.legend(loc="lower right", fontsize="x-small", framealpha=0.85)
+    return art
+
+
+def _blitter(fig, update, n_frames):
+    """``render()``: yield each frame number after blitting that frame onto the canvas."""
 
     def render():
-        """Yield frame numbers after blitting each frame onto the canvas."""
         canvas = fig.canvas
         canvas.draw()  # the background: animated artists are left out
         background = canvas.copy_from_bbox(fig.bbox)
         try:
-            for f in range(len(idx)):
+            for f in range(n_frames):
                 canvas.restore_region(background)
                 for artist in update(f):
                     fig.draw_artist(artist)
@@ -468,14 +532,4 @@ def animate(
         finally:
             update(0)
 
-    from matplotlib import animation
-
-    GifWriter, RobotAnimation = _writer_classes()
-    result = RobotAnimation(fig, update, len(idx), render, interval=1000.0 / fps, blit=True,
-                            repeat=True)
-    if target is not None:
-        out, suffix = target
-        writer = GifWriter(fps=fps) if suffix == ".gif" else animation.FFMpegWriter(fps=fps)
-        result.save(str(out), writer=writer, progress_callback=progress)
-    return result
-
+    return render

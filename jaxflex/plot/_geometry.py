@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from .._checks import check_in_range, check_int
+
 #: Points drawn along each link.
 POINTS_PER_LINK = 25
 
@@ -72,10 +74,8 @@ def robot_geometry(robot, z, magnification: float = 1.0, points: int = POINTS_PE
     from .._modes import mode_shape
 
     Z = check_z(robot, z)
-    if not (np.isfinite(magnification) and magnification >= 0):
-        raise ValueError(f"magnification = {magnification!r}; expected a finite number >= 0")
-    if not isinstance(points, (int, np.integer)) or points < 2:
-        raise ValueError(f"points = {points!r}; expected an integer >= 2")
+    check_in_range("magnification", magnification, 0.0)
+    check_int("points", points, 2)
     T, N, ne = Z.shape[0], robot.n_links, robot.n_modes
     a, b = _np(robot.platform_size)
     corners = np.array([[a, b], [-a, b], [-a, -b], [a, -b]])

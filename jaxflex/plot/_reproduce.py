@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .._checks import check_in_range, check_out_dir
 from .._maneuver import Maneuver
 from .._metrics import input_names
 from .._reproduce import (
     EXPERIMENT_TITLES,
     TIP_THRESHOLD,
-    _check_out_dir,
     _check_run_args,
     _markdown,
     run_experiments,
@@ -286,8 +286,7 @@ def plot_snapshots(
         worst = float(np.max(robot_geometry(robot, Z[idx], 1.0)[2]))
         target = 0.25 * float(np.min(_np(robot.link_length)))
         magnification = nice_factor(target / worst) if worst > 0 else 1.0
-    if not (np.isfinite(magnification) and magnification >= 1.0):
-        raise ValueError(f"magnification = {magnification!r}; expected a number >= 1")
+    check_in_range("magnification", magnification, 1.0)
     rects, chains, _ = robot_geometry(robot, Z[idx], magnification)
 
     if ax is None:
@@ -450,7 +449,7 @@ def reproduce(
     """
     start = time.perf_counter()
     _check_run_args(t_final, n_save)
-    path = _check_out_dir(out_dir)
+    path = check_out_dir("out_dir", out_dir)
     robot = Robot.paper_printed() if printed_stiffness else Robot.paper()
     maneuver = Maneuver.paper()
     trajs, seconds = run_experiments(robot, maneuver, t_final=t_final, n_save=n_save,
