@@ -32,6 +32,12 @@ SCIPY_RTOL, SCIPY_ATOL = 1e-6, 1e-9  # the baseline's benchmark tolerances (benc
 # both are closed forms or exact quadratures, measured at 1e-13 to 1e-12.
 RTOL_MODEL = 1e-10
 
+# The LQR's Riccati and Lyapunov solutions (and its gain) against SciPy's
+# (scipy.linalg.solve_continuous_are / solve_continuous_lyapunov), relative in the
+# Frobenius norm: two backward-stable solvers of the same equation, measured at 1e-12
+# and below on the paper robot's well-conditioned designs.
+RTOL_SCIPY = 1e-9
+
 # Exact tracking under inverse control from a zero initial error: the error is the
 # integration error of a state that stays on the reference, 1e-9 or below at the
 # default tolerances.

@@ -20,8 +20,8 @@ import pytest  # noqa: E402
 from PIL import Image  # noqa: E402
 
 import jaxflex as jf  # noqa: E402
-from jaxflex.plot._animate import animate, robot_geometry  # noqa: E402
 from jaxflex.cli import main  # noqa: E402
+from jaxflex.plot._animate import animate, robot_geometry  # noqa: E402
 
 #: Tip-amplitude of the synthetic vibration, m; the automatic magnification should
 #: draw the largest deflection at about a quarter link (0.25 m): 0.25 / 0.01 -> x20.

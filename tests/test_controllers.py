@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sl
-from helpers import TRACK_TOL, assert_matches_baseline
+from helpers import RTOL_SCIPY, TRACK_TOL, assert_matches_baseline
 
 import jaxflex as jf
 import jaxflex._simulate as _sim
@@ -38,7 +38,6 @@ import jaxflex._simulate as _sim
 # ----------------------------------------------------------------- named tolerances
 VISIBLE_TIP = 1e-3  # "visibly non-zero" tip deflection, m
 DAMPING_FACTOR = 10.0  # required envelope reduction within 10 s of the switch
-RTOL_SCIPY = 1e-9  # LQR against SciPy (relative, Frobenius norm)
 W_RTOL = 1e-6  # allowed increase of W between samples, relative to W(t_s)
 
 T_SWITCH = 5.0

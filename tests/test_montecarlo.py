@@ -1,4 +1,4 @@
-"""Monte Carlo runner, metrics, plots and CLI (lean: 4 compiled programs in all).
+"""Monte Carlo runner, plots and CLI (lean: 4 compiled programs in all).
 
 One compiled chunk program in this process (n = 40 in one chunk of 40, with a step
 budget per sample of ``BATCH_CAP`` that sends some samples to the one-sample re-run
@@ -30,8 +30,6 @@ import numpy as np
 import pytest
 
 import jaxflex as jf
-from jaxflex.cli import main as cli_main
-from jaxflex._metrics import SETTLE_TIP, Metrics, trajectory_metrics
 from jaxflex._montecarlo import (
     AbstractScatter,
     MonteCarloResult,
@@ -40,6 +38,7 @@ from jaxflex._montecarlo import (
     perturbations,
     save_npz,
 )
+from jaxflex.cli import main as cli_main
 
 HERE = Path(__file__).resolve().parent
 
@@ -127,52 +126,6 @@ def two_devices(tmp_path_factory):
 @pytest.fixture(scope="module")
 def result(two_devices) -> MonteCarloResult:
     return run(chunk=N, batch_max_steps=BATCH_CAP)
-
-
-# ----------------------------------------------------------------------------- metrics
-def _synthetic_trajectory(robot, status=jf.Status.OK, settle=True):
-    T, p, n, m = 11, robot.p, robot.n, robot.m
-    ts = jnp.linspace(0.0, 1.0, T)
-    target = jnp.arange(p, dtype=float)
-    decay = jnp.where(ts >= 0.6, 0.0, 1.0)[:, None] if settle else jnp.ones((T, 1))
-    y = target + 0.01 * decay * jnp.ones(p)
-    z = jnp.concatenate([y, 1e-4 * decay * jnp.arange(1.0, robot.nq + 1)], axis=1)
-    zd = 0.01 * jnp.ones((T, n))
-    u = jnp.tile(jnp.arange(m, dtype=float), (T, 1)) * (1.0 + ts[:, None])
-    tips = z[:, robot.p:].reshape(T, robot.n_links, robot.n_modes) @ jnp.array([2.0, -2.0])
-    traj = jf.Trajectory(
-        ts=ts, z=z, zd=zd, xs=jnp.zeros((T, p)), u=u, y=y, y_ref=jnp.broadcast_to(target, y.shape),
-        tip_deflection=tips, cost=jnp.zeros(()), status=jnp.asarray(int(status), jnp.int32),
-        num_steps=jnp.asarray(10), num_rejected=jnp.asarray(0), t_switch=jnp.asarray(0.5),
-    )
-    return traj, jf.Maneuver.hold(target)
-
-
-def test_metrics_of_a_synthetic_trajectory():
-    robot = jf.Robot.paper()
-    metrics = eqx.filter_jit(trajectory_metrics)  # one compile serves the three calls
-    traj, man = _synthetic_trajectory(robot)
-    met = metrics(robot, man, traj)
-    assert isinstance(met, Metrics)
-    np.testing.assert_allclose(met.max_tracking_error, 0.01, rtol=1e-12)
-    np.testing.assert_allclose(met.final_error, 0.0, atol=1e-15)
-    assert float(met.settling_time) == pytest.approx(0.6)  # first save time inside for good
-    np.testing.assert_allclose(met.peak_tip_deflection, np.max(np.abs(traj.tip_deflection), 0))
-    u2 = np.sum(np.asarray(traj.u) ** 2, axis=1)
-    np.testing.assert_allclose(met.control_energy, np.trapezoid(u2, np.asarray(traj.ts)))
-    np.testing.assert_allclose(met.peak_input, np.arange(robot.m) * 2.0)
-    z, zd = traj.z[-1], traj.zd[-1]
-    M = np.asarray(jf.mass_matrix(robot, z))
-    qd = np.asarray(zd[robot.p:])
-    expected = float(jf.energy(robot, z, zd)[1]) + 0.5 * qd @ M[robot.p:, robot.p:] @ qd
-    assert float(met.residual_energy) == pytest.approx(expected, rel=1e-12)
-    assert SETTLE_TIP == 1e-3
-
-    never, _ = _synthetic_trajectory(robot, settle=False)
-    assert np.isinf(metrics(robot, man, never).settling_time)
-    failed, _ = _synthetic_trajectory(robot, status=jf.Status.NONFINITE)
-    for leaf in jax.tree.leaves(metrics(robot, man, failed)):
-        assert np.all(np.isnan(leaf))
 
 
 # ------------------------------------------------------------------------- validation

@@ -13,11 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sl
+from helpers import RTOL_SCIPY
 
 from jaxflex._riccati import LQRResult, care, lqr, lyapunov
 
 # Named tolerances.
-RTOL_SCIPY = 1e-9  # agreement of S with scipy.linalg.solve_continuous_are (relative, Frobenius)
 RTOL_RESIDUAL = 1e-12  # Riccati residual relative to ||Q|| + 2||A|| ||S|| + ||G|| ||S||^2
 RTOL_GAIN = 1e-10  # K against R^-1 B^T S computed in NumPy
 RTOL_EIG = 1e-8  # closed-loop eigenvalues against numpy.linalg.eigvals

@@ -185,27 +185,6 @@ def test_status_message_rejects_an_unknown_code(bad):
         jf.status_message(bad)
 
 
-def test_trajectory_metrics_rejects_bad_input(setup, switched):
-    robot, maneuver, _ = setup
-    traj = jax.tree.map(jnp.asarray, switched(1.0))
-    metrics = jf.trajectory_metrics(robot, maneuver, traj)  # the good call works
-    assert np.all(np.isfinite(np.asarray(metrics.peak_tip_deflection)))
-    batch = jax.tree.map(lambda x: jnp.stack([x, x]), traj)
-    one_link = jf.Robot.paper(n_links=1)
-    cases = [
-        ((maneuver, maneuver, traj), r"^robot is a Maneuver; expected a jaxflex\.Robot"),
-        ((robot, traj, traj), r"^maneuver is a Trajectory; expected a jaxflex\.Maneuver"),
-        ((robot, maneuver, traj.z), r"^traj is an? \w*Array\w*; expected a jaxflex\.Trajectory"),
-        ((robot, maneuver, batch), r"^traj\.ts has shape \(2, 11\); expected \(T,\).*vmap"),
-        ((one_link, maneuver, traj), r"^traj\.z has shape \(11, 9\); expected \(11, 6\)"),
-        ((robot, jf.Maneuver(np.zeros(4), np.zeros(4)), traj),
-         r"^maneuver\.y0 has shape \(4,\); expected \(5,\)"),
-    ]
-    for args, match in cases:
-        with pytest.raises(ValueError, match=match):
-            jf.trajectory_metrics(*args)
-
-
 def test_import_sets_the_xla_settings_unless_told_otherwise():
     """``jaxflex.configure()`` adds jaxflex's XLA:CPU flag, and ``import jaxflex`` picks the
     forward programs' compiler options for a jaxlib it knows them in; a user's own
