@@ -134,7 +134,7 @@ def _holdout_weights(weights):
     The training limits are the untuned peaks on the tuner's own maneuvers; a held-out
     maneuver has others, and the comparison of the designs' peaks is the held-out
     ``peak_u`` percentiles themselves."""
-    return weights.replace(limit=0.0, u_limit=np.inf, limit_margin=0.0)
+    return weights.replace(limit=0.0, u_limit=float("inf"), limit_margin=0.0)
 
 
 def _check_args(args) -> Path:
