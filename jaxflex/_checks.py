@@ -105,7 +105,7 @@ def check_finite(name: str, x) -> None:
         if arr.ndim == 0:
             fail(name, arr, "a finite number")
         where = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-        fail(name, arr, f"finite numbers (entry {where} is not)")
+        fail(name, arr, f"finite numbers (entry {where} is {show(arr[where])})")
 
 
 def check_positive(name: str, x, *, allow_zero: bool = False, note: str | None = None) -> None:
@@ -131,6 +131,49 @@ def check_in_range(name: str, x, low: float = -math.inf, high: float = math.inf,
         if arr.ndim:
             expected = "every entry " + expected.removeprefix("a ")
         fail(name, arr, _with_note(expected, note))
+
+
+#: A weight matrix is symmetric when ``max |X - X^T| <= SYM_RTOL * max(1, max |X|)``, and
+#: positive semidefinite when its smallest eigenvalue is ``>= -PSD_RTOL * max(1, max |eig|)``:
+#: the LQR's Riccati solve takes ``(X + X^T) / 2`` and is accurate to these sizes.
+SYM_RTOL = 1e-8
+PSD_RTOL = 1e-8
+
+
+def check_symmetric(name: str, X) -> None:
+    """Raise ``ValueError`` unless a concrete square ``X`` is symmetric (``SYM_RTOL``)."""
+    if not is_concrete(X):
+        return
+    Xn = np.asarray(X, dtype=float)
+    asym = float(np.max(np.abs(Xn - Xn.T), initial=0.0))
+    tol = SYM_RTOL * max(1.0, float(np.max(np.abs(Xn), initial=0.0)))
+    if asym > tol:
+        raise ValueError(f"{name} has max |{name} - {name}^T| = {asym:.3g} (tolerance "
+                         f"{tol:.3g}); expected a symmetric matrix")
+
+
+def check_semidefinite(name: str, X) -> None:
+    """Raise ``ValueError`` unless a concrete symmetric ``X`` is positive semidefinite."""
+    if not is_concrete(X) or np.size(X) == 0:
+        return
+    Xn = np.asarray(X, dtype=float)
+    lam = np.linalg.eigvalsh(0.5 * (Xn + Xn.T))
+    tol = PSD_RTOL * max(1.0, float(np.max(np.abs(lam))))
+    if lam[0] < -tol:
+        raise ValueError(f"{name} has smallest eigenvalue {lam[0]:.6g} (tolerance {-tol:.3g}); "
+                         "expected a positive semidefinite matrix")
+
+
+def check_definite(name: str, X) -> None:
+    """Raise ``ValueError`` unless a concrete symmetric ``X`` (m x m) is positive definite:
+    its smallest eigenvalue above ``m eps`` times its largest (invertible in float64)."""
+    if not is_concrete(X) or np.size(X) == 0:
+        return
+    Xn = np.asarray(X, dtype=float)
+    lam = np.linalg.eigvalsh(0.5 * (Xn + Xn.T))
+    if not lam[0] > lam.size * np.finfo(float).eps * max(float(lam[-1]), 0.0):
+        raise ValueError(f"{name} has eigenvalues in [{lam[0]:.6g}, {lam[-1]:.6g}]; expected a "
+                         "positive definite matrix")
 
 
 def _is_real(value) -> bool:

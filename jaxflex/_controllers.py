@@ -33,7 +33,16 @@ import jax.numpy as jnp
 import numpy as np
 from equinox import AbstractVar
 
-from ._checks import check_finite, check_in_range, check_positive, check_shape, is_concrete
+from ._checks import (
+    check_definite,
+    check_finite,
+    check_in_range,
+    check_positive,
+    check_semidefinite,
+    check_shape,
+    check_symmetric,
+    is_concrete,
+)
 from ._custom_types import Array, Float, PyTree
 from ._linalg import lu_solve, matvec
 from ._linearize import _decoupled_model, _linearize
@@ -238,17 +247,8 @@ def _check_matrix(name, X, size, *, definite: bool):
     check_finite(name, X)
     if not is_concrete(X) or size == 0:
         return
-    Xn = np.asarray(X)
-    if not np.allclose(Xn, Xn.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(Xn).max())):
-        raise ValueError(f"{name} is not symmetric: max |{name} - {name}^T| = "
-                         f"{np.abs(Xn - Xn.T).max():.3g}")
-    w = np.linalg.eigvalsh(0.5 * (Xn + Xn.T))
-    if definite and w.min() <= 0:
-        raise ValueError(f"{name} must be positive definite; smallest eigenvalue {w.min():.6g}")
-    if not definite and w.min() < -1e-12 * max(1.0, abs(w).max()):
-        raise ValueError(
-            f"{name} must be positive semidefinite; smallest eigenvalue {w.min():.6g}"
-        )
+    check_symmetric(name, X)
+    (check_definite if definite else check_semidefinite)(name, X)
 
 
 def _as_weight_matrix(x):

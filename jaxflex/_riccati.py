@@ -55,6 +55,8 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
+from ._checks import check_definite, check_finite, check_semidefinite, check_symmetric, is_concrete
+
 # Newton iterations for the sign function: at most this many (it typically needs
 # 10-25 with determinant scaling).
 _SIGN_MAXITER = 100
@@ -62,8 +64,6 @@ _SIGN_MAXITER = 100
 _NEWTON_STEPS = 3
 
 # Tolerances of the concrete-input checks (relative to the matrix norms involved).
-_SYM_RTOL = 1e-8  # Q and R must be symmetric to this relative tolerance
-_PSD_RTOL = 1e-8  # Q may have eigenvalues down to -_PSD_RTOL * ||Q||
 _PBH_RTOL = 1.5e-8  # PBH rank test: singular value below this * norm counts as zero
 
 
@@ -88,10 +88,6 @@ class LQRResult(NamedTuple):
 # ---------------------------------------------------------------------------
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def _as_array(x):
     # Nested lists and scalars become NumPy arrays; JAX arrays and tracers pass through.
     return x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
@@ -109,35 +105,16 @@ def _float_dtype(*xs):
 def _check_square(name: str, x, n: int | None = None, what: str = "") -> None:
     shape = np.shape(x)
     if n is None and (len(shape) != 2 or shape[0] != shape[1]):
-        raise ValueError(f"{name} must be a square 2-D matrix, got shape {shape}")
+        raise ValueError(f"{name} has shape {shape}; expected a square matrix (n, n)")
     if n is not None and shape != (n, n):
-        raise ValueError(f"{name} must have shape ({n}, {n}){what}, got shape {shape}")
+        raise ValueError(f"{name} has shape {shape}; expected ({n}, {n}){what}")
 
 
 def _check_real_finite(name: str, x) -> None:
     dtype = jnp.result_type(x)
     if jnp.issubdtype(dtype, jnp.complexfloating):
-        raise ValueError(f"{name} must be real, got dtype {dtype}")
-    if _is_concrete(x):
-        xn = np.asarray(x)
-        if not np.all(np.isfinite(xn)):
-            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(xn))[0])
-            raise ValueError(
-                f"{name} must be finite, got {xn[bad]} at index {bad} "
-                f"({int(np.sum(~np.isfinite(xn)))} non-finite entries)"
-            )
-
-
-def _check_symmetric(name: str, x) -> None:
-    if _is_concrete(x):
-        xn = np.asarray(x, dtype=float)
-        asym = float(np.max(np.abs(xn - xn.T), initial=0.0))
-        scale = max(1.0, float(np.max(np.abs(xn), initial=0.0)))
-        if asym > _SYM_RTOL * scale:
-            raise ValueError(
-                f"{name} must be symmetric, got max |{name} - {name}^T| = {asym:.3g} "
-                f"(tolerance {_SYM_RTOL * scale:.3g})"
-            )
+        raise ValueError(f"{name} has dtype {dtype}; expected a real matrix")
+    check_finite(name, x)
 
 
 def _check_lqr_args(A, B, Q, R) -> None:
@@ -155,25 +132,11 @@ def _check_lqr_args(A, B, Q, R) -> None:
     _check_square("R", R, m, f" (m x m with m = {m} inputs, from B)")
     for name, x in (("A", A), ("B", B), ("Q", Q), ("R", R)):
         _check_real_finite(name, x)
-    _check_symmetric("Q", Q)
-    _check_symmetric("R", R)
-    if _is_concrete(Q):
-        Qn = np.asarray(Q, dtype=float)
-        lam = np.linalg.eigvalsh(0.5 * (Qn + Qn.T))
-        tol = _PSD_RTOL * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
-        if lam.size and lam[0] < -tol:
-            raise ValueError(
-                f"Q must be positive semidefinite, got smallest eigenvalue {lam[0]:.6g} "
-                f"(tolerance {-tol:.3g})"
-            )
-    if _is_concrete(R):
-        Rn = np.asarray(R, dtype=float)
-        lam = np.linalg.eigvalsh(0.5 * (Rn + Rn.T))
-        if not lam[0] > m * np.finfo(float).eps * max(float(lam[-1]), 0.0):
-            raise ValueError(
-                f"R must be positive definite, got eigenvalues in [{lam[0]:.6g}, {lam[-1]:.6g}]"
-            )
-    if _is_concrete(A) and _is_concrete(B):
+    check_symmetric("Q", Q)
+    check_symmetric("R", R)
+    check_semidefinite("Q", Q)
+    check_definite("R", R)
+    if is_concrete(A) and is_concrete(B):
         An = np.asarray(A, dtype=float)
         Bn = np.asarray(B, dtype=float)
         lam = np.linalg.eigvals(An)
@@ -193,7 +156,7 @@ def _check_lqr_args(A, B, Q, R) -> None:
                     f"gives smallest singular value {smin:.3g} of the row-equilibrated "
                     f"[A - mu I, B] (tolerance {_PBH_RTOL * np.sqrt(n):.3g})"
                 )
-        if _is_concrete(Q):
+        if is_concrete(Q):
             Qn = np.asarray(Q, dtype=float)
             scale = max(1.0, float(np.linalg.norm(np.vstack([An, Qn]), 2)))
             for mu in lam[np.abs(lam.real) <= _PBH_RTOL * scale]:
@@ -436,7 +399,7 @@ def lyapunov(A: Float[ArrayLike, "n n"], Q: Float[ArrayLike, "n n"]) -> Float[Ar
     _check_square("Q", Q, n, f" (same as A, whose shape is {np.shape(A)})")
     _check_real_finite("A", A)
     _check_real_finite("Q", Q)
-    if _is_concrete(A):
+    if is_concrete(A):
         lam = np.linalg.eigvals(np.asarray(A, dtype=float))
         if lam.size and np.max(lam.real) >= 0:
             raise ValueError(

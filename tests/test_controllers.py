@@ -298,13 +298,19 @@ def no_integration(monkeypatch):
         (dict(stabilizer="velocity", lambda_e=-1.0), "lambda_e"),
         (dict(stabilizer="none", lambda_e=float("nan")), "lambda_e"),
         (dict(stabilizer="decoupled", t_switch=-1.0), "t_switch"),
-        (dict(stabilizer="composite", Q=np.triu(np.ones((18, 18)))), "^Q is not symmetric"),
-        (dict(stabilizer="composite", Q=-np.ones(18)), "^Q must be positive semidefinite"),
-        (dict(stabilizer="composite", R=np.zeros(9)), "^R must be positive definite"),
-        (dict(stabilizer="composite", R=np.ones((9, 9))), "^R must be positive definite"),
+        (dict(stabilizer="composite", Q=np.triu(np.ones((18, 18)))),
+         r"^Q has max \|Q - Q\^T\| = .*; expected a symmetric matrix"),
+        (dict(stabilizer="composite", Q=-np.ones(18)),
+         "^Q has smallest eigenvalue .*; expected a positive semidefinite"),
+        (dict(stabilizer="composite", R=np.zeros(9)),
+         "^R has eigenvalues .*; expected a positive definite"),
+        (dict(stabilizer="composite", R=np.ones((9, 9))),
+         "^R has eigenvalues .*; expected a positive definite"),
         (dict(stabilizer="composite", Q=np.ones(17)), r"^Q has shape \(17, 17\)"),
-        (dict(stabilizer="decoupled", Q_f=-np.ones(8)), "^Q_f must be positive semidefinite"),
-        (dict(stabilizer="decoupled", R_f=np.zeros(4)), "^R_f must be positive definite"),
+        (dict(stabilizer="decoupled", Q_f=-np.ones(8)),
+         "^Q_f has smallest eigenvalue .*; expected a positive semidefinite"),
+        (dict(stabilizer="decoupled", R_f=np.zeros(4)),
+         "^R_f has eigenvalues .*; expected a positive definite"),
         (dict(stabilizer="velocity", velocity_gain=-1.0), "velocity_gain"),
         (dict(stabilizer="bogus"), "stabilizer"),
     ],
@@ -331,7 +337,7 @@ def test_gains_set_after_construction_are_checked_before_integration(
 ):
     ctrl = jf.paper_controller(robot, "composite")
     bad = eqx.tree_at(lambda c: c.R, ctrl, -jnp.eye(robot.m))
-    with pytest.raises(ValueError, match="^R must be positive definite"):
+    with pytest.raises(ValueError, match="^R has eigenvalues .*; expected a positive definite"):
         jf.simulate(robot, maneuver, bad, 10.0)
     bad = eqx.tree_at(lambda c: c.lambda_e, ctrl, jnp.asarray(0.0))
     with pytest.raises(ValueError, match="lambda_e"):
