@@ -22,8 +22,14 @@ evaluation's, measured in this run, interleaved (``cost_ratio``).
 4. random search (``tuning.random_search``, (1+1)-ES, initial step ``--sigma``), the
    same budget.
 
-Reported per method: the best loss reached (the tuner's: its selected, feasible
-iterate), the evaluations, the CPU and wall time; and the per-step cost of Adam
+Every method is held to the same feasibility rule as the tuner's selection: a result
+counts only if its check integral over the limits (``tuning.limit_excess``) is at most
+``tuning.FEASIBILITY_TOLERANCE``. A derivative-free method checks each candidate that
+would improve on its best with one more forward evaluation, under the check's weight
+(``LossWeights.limit_probe = 1``), counted in its budget.
+
+Reported per method: the best feasible loss reached, the evaluations, the CPU and
+wall time; and the per-step cost of Adam
 against one value-and-gradient (the tuner's overhead). JSON to ``--json``.
 
 Example::
@@ -62,6 +68,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sigma", type=float, default=0.3,
                     help="initial step of CMA-ES and random search, in log-gain units")
+    ap.add_argument("--limit-margin", type=float, default=0.0,
+                    help="the default objective's back-off from the limits (tune --limit-margin)")
+    ap.add_argument("--lr", type=float, default=0.05, help="Adam's step size")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -77,10 +86,10 @@ def main(argv=None) -> int:
     def config(name="adam"):
         return tn.TuneConfig(stabilizer=args.stabilizer, options=options, t_switch=5.0,
                              batch_size=batch, resample=False, seed=args.seed,
-                             optimizer_name=name)
+                             learning_rate=args.lr, optimizer_name=name)
 
     c0, w0 = _clock()
-    tuner = tn.Tuner(robot, maneuver, config())
+    tuner = tn.Tuner(robot, maneuver, config(), limit_margin=args.limit_margin)
     c1, w1 = _clock()
     weights, eval_batch = tuner.weights, tuner.evaluation_batch()
     start = tuner.init_params
@@ -89,6 +98,35 @@ def main(argv=None) -> int:
 
     def forward(params) -> float:
         return float(tn.batch_value((params, weights), eval_batch, options)[0])
+
+    probe = weights.replace(limit_probe=1.0)
+
+    def excess(params, loss) -> float:
+        """The check integral of ``params`` (whose loss is ``loss``): the same program
+        under the check's weight 1, minus the loss."""
+        return float(tn.batch_value((params, probe), eval_batch, options)[0]) - loss
+
+    class Feasible:
+        """A derivative-free method's view of the loss: the loss itself, the best
+        feasible value so far, and the evaluations spent (checks included). Past the
+        budget it evaluates nothing and returns inf. With ``rejects``, an infeasible
+        candidate that would improve on the best reads as inf (a failed step)."""
+
+        def __init__(self, budget: int, rejects: bool):
+            self.best, self.n, self.budget, self.rejects = untuned, 0, budget, rejects
+
+        def __call__(self, params) -> float:
+            if self.n >= self.budget:
+                return np.inf
+            v = forward(params)
+            self.n += 1
+            if np.isfinite(v) and v < self.best:
+                self.n += 1
+                if excess(params, v) <= tn.FEASIBILITY_TOLERANCE:
+                    self.best = v
+                elif self.rejects:
+                    return np.inf
+            return v
 
     forward(start)  # compile
     fwd_cpu, vg_cpu, vg_wall = [], [], []
@@ -107,6 +145,7 @@ def main(argv=None) -> int:
     print(f"forward {t_fwd:.2f} s CPU, value-and-gradient {t_vg:.2f} s CPU: ratio {ratio:.2f}; "
           f"budget {budget} forward evaluations", flush=True)
     untuned = forward(start)
+    print(f"untuned loss {untuned:.6g}, check {excess(start, untuned):.3g} s", flush=True)
     methods = args.methods.split(",")
     out = {"problem": args.problem, "batch": batch, "stabilizer": args.stabilizer,
            "steps": args.steps, "t_final": args.t_final, "cost_ratio": ratio,
@@ -183,22 +222,21 @@ def main(argv=None) -> int:
             es = cma.CMAEvolutionStrategy(x0[~frozen], args.sigma, {"seed": args.seed + 1,
                                                              "verbose": -9})
             full = x0.copy()
-            best, n_eval = untuned, 0
+            # CMA-ES ranks by the penalized loss; only a would-be best is checked.
+            f = Feasible(budget, rejects=False)
             history = []
             a = _clock()
-            while n_eval < budget:
+            while f.n < budget:
                 cands = es.ask()
                 vals = []
                 for z in cands:
                     full[~frozen] = z
-                    v = forward(unflatten(full)) if n_eval < budget else np.inf
-                    n_eval += 1
-                    v = v if np.isfinite(v) else 1e12
-                    vals.append(v)
-                    best = min(best, v)
-                    history.append(best)
+                    v = f(unflatten(full))
+                    vals.append(v if np.isfinite(v) else 1e12)
+                    history.append(f.best)
                 es.tell(cands, vals)
             b = _clock()
+            best, n_eval = f.best, f.n
             out["methods"]["cma"] = {"loss": best, "evaluations": n_eval, "cpu_s": b[0] - a[0],
                                      "wall_s": b[1] - a[1], "history": history}
             print("cma", best, n_eval, flush=True)
@@ -207,12 +245,14 @@ def main(argv=None) -> int:
     if "random" in methods:
         try:
             a = _clock()
-            rs = tn.random_search(forward, start, budget, sigma=args.sigma, seed=args.seed)
+            # An infeasible improvement is a failed step of the (1+1)-ES.
+            f = Feasible(budget, rejects=True)
+            rs = tn.random_search(f, start, budget, sigma=args.sigma, seed=args.seed)
             b = _clock()
-            out["methods"]["random"] = {"loss": rs.loss, "evaluations": budget,
+            out["methods"]["random"] = {"loss": f.best, "evaluations": f.n,
                                         "cpu_s": b[0] - a[0], "wall_s": b[1] - a[1],
                                         "history": rs.history}
-            print("random", rs.loss, flush=True)
+            print("random", f.best, f.n, flush=True)
         except Exception as err:  # a benchmark reports a failure and goes on
             failed("random", err)
     for name, m in out["methods"].items():

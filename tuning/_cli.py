@@ -225,7 +225,6 @@ def run(args) -> int:
 
     import jaxflex as jf
     import tuning
-
     from jaxflex.plot import (
         plot_holdout_histograms,
         plot_loss_history,

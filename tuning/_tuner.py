@@ -491,8 +491,9 @@ class Tuner:
         It simulates the untuned design (``init``) on every sample of
         :meth:`evaluation_batch`: its peak inputs (:func:`tuning.peak_inputs`) give the
         limits (per sample on a fixed batch, else the largest over the samples: module
-        docstring), and its terms over ``[t_from, t_final]`` the normalization. The untuned design's loss on that batch is then
-        the number of scored terms (its limit term is 0 without a margin). Stored in ``self.untuned``.
+        docstring), and its terms over ``[t_from, t_final]`` the normalization. The
+        untuned design's loss on that batch is then the number of scored terms (its
+        limit term is 0 without a margin). Stored in ``self.untuned``.
         With ``limits=False`` there is no limit (and no peak to measure).
         """
         batch = self.evaluation_batch()
