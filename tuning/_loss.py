@@ -27,8 +27,8 @@ test is a check integral of the same hinge over the limits themselves (no margin
 ``LossWeights.limit_margin``), read off the gradient (:func:`limit_excess`), against
 :data:`FEASIBILITY_TOLERANCE`: a stage can overshoot by more than ``δ`` where an input
 jumps (the switch), while the solution itself stays inside. With a softness ``s > 0``
-it is the smooth ``P(x) = (s softplus(x / s))²``, which tends to the hinge as ``s -> 0`` but charges
-``(0.69 s)²`` at the limit itself.
+it is the smooth ``P(x) = (s softplus(x / s))²``, which tends to the hinge as
+``s -> 0`` but charges ``(0.69 s)²`` at the limit itself.
 
 The default objective (:func:`normalized_weights`, which :class:`tuning.Tuner` uses
 unless given weights) divides each term by the untuned design's own value, so that
