@@ -16,9 +16,16 @@ traces them, so a change of value reuses the compiled program. What fixes a prog
 is the stabilizer (static in :class:`PaperController`), the robot's shape and the
 horizon (``t_final`` is static in ``jaxflex.simulate``): the horizon is therefore one
 of a few fixed values, and the first run of each stabilizer at each horizon compiles
-(JAX's persistent cache keeps the program for the next session). The analysis (gains,
+(after :func:`jaxflex.configure`, JAX's persistent cache keeps the program for the
+next session). The analysis (gains,
 eigenvalues, metrics) is one more small jitted program per stabilizer and horizon.
 All arithmetic on the settings is NumPy on the host, so no change of value traces anything.
+
+Drawing. The figure's axes and artists are made once; a redraw sets the artists'
+data. The axes keep their limits while a new run fits them (and fills a good part of
+them), so that a change reads against the last run; while they are kept, a redraw
+restores the drawn axes (frames, ticks, labels, titles) as a bitmap and draws only
+the curves and markers on it, as matplotlib's blitting does.
 
 Latest wins. A change stores its settings in a single pending slot and, unless a
 simulation is running, starts one (in a worker thread, or in the caller's thread
@@ -539,7 +546,7 @@ class Explorer(widgets.VBox):
         first = (settings.stabilizer, settings.horizon) not in self._compiled
         self._say("simulating..." + (
             f" (the first run of the {settings.stabilizer} stabilizer at the "
-            f"{settings.horizon:g} s horizon compiles its program: tens of seconds)"
+            f"{settings.horizon:g} s horizon compiles its program first)"
             if first else ""))
         try:
             run = self.compute(settings)
