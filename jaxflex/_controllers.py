@@ -43,7 +43,7 @@ from ._checks import (
     check_symmetric,
     is_concrete,
 )
-from ._custom_types import Array, Float, PyTree
+from ._custom_types import Array, Float, PyTree, f64
 from ._linalg import lu_solve, matvec
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver, reference
@@ -83,9 +83,6 @@ def check_stabilizer(stabilizer) -> None:
     if stabilizer not in _DESIGNS:
         raise ValueError(f"stabilizer = {stabilizer!r}; expected one of {STABILIZERS}")
 
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
 
 
 class AbstractController(eqx.Module):
@@ -279,13 +276,13 @@ class PaperController(AbstractController):
     """
 
     stabilizer: Stabilizer = eqx.field(static=True)
-    lambda_e: Float[Array, ""] = eqx.field(converter=_f64)
-    t_switch: Float[Array, ""] = eqx.field(converter=_f64)
+    lambda_e: Float[Array, ""] = eqx.field(converter=f64)
+    t_switch: Float[Array, ""] = eqx.field(converter=f64)
     Q: Float[Array, "2n 2n"] = eqx.field(converter=_as_weight_matrix)
     R: Float[Array, "m m"] = eqx.field(converter=_as_weight_matrix)
     Q_f: Float[Array, "2nq 2nq"] = eqx.field(converter=_as_weight_matrix)
     R_f: Float[Array, "s s"] = eqx.field(converter=_as_weight_matrix)
-    velocity_gain: Float[Array, ""] = eqx.field(converter=_f64)
+    velocity_gain: Float[Array, ""] = eqx.field(converter=f64)
 
     def __check_init__(self):
         check_stabilizer(self.stabilizer)

@@ -7,6 +7,7 @@ actuators, ``N`` links, ``T`` save times, ``B`` batch.
 
 from typing import Any
 
+import jax.numpy as jnp
 from jaxtyping import Array as Array
 from jaxtyping import ArrayLike as ArrayLike
 from jaxtyping import Bool as Bool
@@ -20,4 +21,14 @@ Velocities = Float[Array, " n"]
 Inputs = Float[Array, " m"]
 Outputs = Float[Array, " p"]
 PyTree = Any
+
+
+def f64(x) -> Array:
+    """``x`` as a float64 JAX array: the converter of every float field of the modules."""
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def f64_or_none(x) -> Array | None:
+    """:func:`f64`, with ``None`` (an optional field left unset) kept as ``None``."""
+    return None if x is None else f64(x)
 

@@ -13,11 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_finite, check_positive, check_shape, fail, is_concrete
-from ._custom_types import Array, Float
-
-
-def _f64(x):
-    return None if x is None else jnp.asarray(x, dtype=jnp.float64)
+from ._custom_types import Array, Float, f64_or_none
 
 
 def s_curve(s):
@@ -55,11 +51,11 @@ class Maneuver(eqx.Module):
         zd0: initial velocities, shape (n,); ``None`` = at rest.
     """
 
-    y0: Float[Array, " p"] = eqx.field(converter=_f64)
-    y_target: Float[Array, " p"] = eqx.field(converter=_f64)
-    tau: Float[Array, ""] = eqx.field(converter=_f64, default=5.0)
-    q0: Float[Array, " nq"] | None = eqx.field(converter=_f64, default=None)
-    zd0: Float[Array, " n"] | None = eqx.field(converter=_f64, default=None)
+    y0: Float[Array, " p"] = eqx.field(converter=f64_or_none)
+    y_target: Float[Array, " p"] = eqx.field(converter=f64_or_none)
+    tau: Float[Array, ""] = eqx.field(converter=f64_or_none, default=5.0)
+    q0: Float[Array, " nq"] | None = eqx.field(converter=f64_or_none, default=None)
+    zd0: Float[Array, " n"] | None = eqx.field(converter=f64_or_none, default=None)
 
     def __check_init__(self):
         check_finite("y0", self.y0)

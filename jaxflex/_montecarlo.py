@@ -136,7 +136,7 @@ from ._checks import (
     fail,
 )
 from ._controllers import AbstractController, Prepared
-from ._custom_types import Array, Float, Int
+from ._custom_types import Array, Float, Int, f64
 from ._maneuver import Maneuver
 from ._metrics import Metrics, metric_names, trajectory_metrics
 from ._robot import Robot, validate_robot
@@ -199,9 +199,6 @@ def _chunk_compiler_options() -> dict | None:
 _CHUNK_COMPILER_OPTIONS = _chunk_compiler_options()
 
 
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
-
 
 class Sample(eqx.Module):
     """The inputs of one sample (leaves carry a leading (n,) axis in a result).
@@ -252,17 +249,17 @@ class Scatter(AbstractScatter):
         payload: relative scatter of the payload mass (0.2).
     """
 
-    y0_position: Float[Array, ""] = eqx.field(converter=_f64, default=0.5)
-    y0_angle: Float[Array, ""] = eqx.field(converter=_f64, default=float(np.deg2rad(5.0)))
-    rate_position: Float[Array, ""] = eqx.field(converter=_f64, default=0.05)
-    rate_angle: Float[Array, ""] = eqx.field(converter=_f64, default=float(np.deg2rad(2.0)))
-    modal: Float[Array, ""] = eqx.field(converter=_f64, default=0.005)
-    modal_rate: Float[Array, ""] = eqx.field(converter=_f64, default=0.05)
-    target_position: Float[Array, ""] = eqx.field(converter=_f64, default=0.5)
-    target_angle: Float[Array, ""] = eqx.field(converter=_f64, default=float(np.deg2rad(5.0)))
-    mass: Float[Array, ""] = eqx.field(converter=_f64, default=0.2)
-    EI: Float[Array, ""] = eqx.field(converter=_f64, default=0.2)
-    payload: Float[Array, ""] = eqx.field(converter=_f64, default=0.2)
+    y0_position: Float[Array, ""] = eqx.field(converter=f64, default=0.5)
+    y0_angle: Float[Array, ""] = eqx.field(converter=f64, default=float(np.deg2rad(5.0)))
+    rate_position: Float[Array, ""] = eqx.field(converter=f64, default=0.05)
+    rate_angle: Float[Array, ""] = eqx.field(converter=f64, default=float(np.deg2rad(2.0)))
+    modal: Float[Array, ""] = eqx.field(converter=f64, default=0.005)
+    modal_rate: Float[Array, ""] = eqx.field(converter=f64, default=0.05)
+    target_position: Float[Array, ""] = eqx.field(converter=f64, default=0.5)
+    target_angle: Float[Array, ""] = eqx.field(converter=f64, default=float(np.deg2rad(5.0)))
+    mass: Float[Array, ""] = eqx.field(converter=f64, default=0.2)
+    EI: Float[Array, ""] = eqx.field(converter=f64, default=0.2)
+    payload: Float[Array, ""] = eqx.field(converter=f64, default=0.2)
 
     def __check_init__(self):
         for name in self.__dataclass_fields__:

@@ -10,11 +10,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_finite, check_int, check_positive, check_shape, is_concrete, show
-from ._custom_types import Array, Float
+from ._custom_types import Array, Float, f64
 
 _KINDS = ("point", "patch")
 
@@ -57,9 +56,6 @@ class Actuator(eqx.Module):
         self.end = end
 
 
-def _f64(x) -> Array:
-    return jnp.asarray(x, dtype=jnp.float64)
-
 
 class Robot(eqx.Module):
     """A free-flying platform carrying a chain of flexible links (docs/model.md §1–§5).
@@ -85,18 +81,18 @@ class Robot(eqx.Module):
         label: a human-readable name.
     """
 
-    platform_mass: Float[Array, ""] = eqx.field(converter=_f64)
-    platform_inertia: Float[Array, ""] = eqx.field(converter=_f64)
-    platform_size: Float[Array, " 2"] = eqx.field(converter=_f64)
-    shoulder: Float[Array, " 2"] = eqx.field(converter=_f64)
-    link_mass: Float[Array, " N"] = eqx.field(converter=_f64)
-    link_length: Float[Array, " N"] = eqx.field(converter=_f64)
-    EI: Float[Array, " N"] = eqx.field(converter=_f64)
-    hub_mass: Float[Array, " N"] = eqx.field(converter=_f64)
-    damping_ratio: Float[Array, " N"] = eqx.field(converter=_f64)
-    payload_mass: Float[Array, ""] = eqx.field(converter=_f64)
-    actuator_start: Float[Array, " s"] = eqx.field(converter=_f64)
-    actuator_end: Float[Array, " s"] = eqx.field(converter=_f64)
+    platform_mass: Float[Array, ""] = eqx.field(converter=f64)
+    platform_inertia: Float[Array, ""] = eqx.field(converter=f64)
+    platform_size: Float[Array, " 2"] = eqx.field(converter=f64)
+    shoulder: Float[Array, " 2"] = eqx.field(converter=f64)
+    link_mass: Float[Array, " N"] = eqx.field(converter=f64)
+    link_length: Float[Array, " N"] = eqx.field(converter=f64)
+    EI: Float[Array, " N"] = eqx.field(converter=f64)
+    hub_mass: Float[Array, " N"] = eqx.field(converter=f64)
+    damping_ratio: Float[Array, " N"] = eqx.field(converter=f64)
+    payload_mass: Float[Array, ""] = eqx.field(converter=f64)
+    actuator_start: Float[Array, " s"] = eqx.field(converter=f64)
+    actuator_end: Float[Array, " s"] = eqx.field(converter=f64)
     n_modes: int = eqx.field(static=True)
     actuator_link: tuple[int, ...] = eqx.field(static=True)
     actuator_kind: tuple[str, ...] = eqx.field(static=True)
