@@ -90,9 +90,9 @@ def _check(args) -> None:
     from ..plot._animate import _check_path
 
     try:
-        _check_path(args.out)
+        _check_path(args.out, "--out")
     except ValueError as err:
-        raise UsageError(str(err).replace("path = ", "--out = ", 1)) from None
+        raise UsageError(str(err)) from None
 
 
 def run(args) -> int:

@@ -94,26 +94,29 @@ def _frame_indices(count: int, every: int, max_frames: int) -> np.ndarray:
     return idx
 
 
-def _check_path(path) -> tuple[Path, str] | None:
+def _check_path(path, name: str = "path") -> tuple[Path, str] | None:
+    """``(path, suffix)`` of a writable ``.gif``/``.mp4`` file name (None: no file)."""
     if path is None:
         return None
     p = Path(os.fspath(path))
     kind = p.suffix.lower()
     if kind not in (".gif", ".mp4"):
-        raise ValueError(f"path = {str(p)!r}; expected a file name ending in .gif or .mp4")
+        raise ValueError(f"{name} = {str(p)!r}; expected a file name ending in .gif or .mp4")
     if kind == ".mp4":
         from matplotlib import animation
 
         if not animation.writers.is_available("ffmpeg"):
             raise ValueError(
-                f"path = {str(p)!r}: writing MP4 needs ffmpeg, which was not found on PATH; "
-                "install ffmpeg or write a .gif instead"
+                f"{name} = {str(p)!r}; expected ffmpeg on PATH: writing MP4 needs ffmpeg "
+                "(install it or write a .gif instead)"
             )
     parent = p.parent
     if not parent.is_dir():
-        raise ValueError(f"path = {str(p)!r}: folder {str(parent)!r} does not exist")
+        raise ValueError(f"{name} = {str(p)!r}; expected an existing folder "
+                         f"({str(parent)!r} does not exist)")
     if not os.access(parent, os.W_OK):
-        raise ValueError(f"path = {str(p)!r}: folder {str(parent)!r} is not writable")
+        raise ValueError(f"{name} = {str(p)!r}; expected a writable folder "
+                         f"({str(parent)!r} is not writable)")
     return p, kind
 
 
