@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Callable
-from typing import Any
 
 import diffrax
 import equinox as eqx
@@ -31,12 +30,14 @@ from ._linalg import gauss_factor
 from ._maneuver import Maneuver, reference
 from ._mechanics import _tip_deflections
 from ._robot import Robot, validate_robot
+from ._solvers import StiffSwitch
 from ._xla import FORWARD_COMPILER_OPTIONS, at_top_level
 
 __all__ = [
     "SimulationError",
     "Status",
     "Trajectory",
+    "phase_solvers",
     "simulate",
     "simulate_batch",
     "status_message",
@@ -111,6 +112,8 @@ class Trajectory(eqx.Module):
         num_steps: accepted + rejected solver steps, all phases.
         num_rejected: rejected steps.
         t_switch: the switching time used, s (NaN for single-phase laws).
+        phase_steps: solver steps per phase, (P,): (before, after) the switch for a
+            two-phase law, (all,) for a single phase; ``None`` where not simulated.
     """
 
     ts: Float[Array, " T"]
@@ -126,6 +129,7 @@ class Trajectory(eqx.Module):
     num_steps: Int[Array, ""]
     num_rejected: Int[Array, ""]
     t_switch: Float[Array, ""]
+    phase_steps: Int[Array, " P"] | None = None
 
     @property
     def ok(self):
@@ -193,7 +197,7 @@ def _simulate(
     controller: AbstractController,
     t_final: float,
     ts,
-    solver,
+    solvers,
     rtol,
     atol,
     dt,
@@ -231,7 +235,7 @@ def _simulate(
     else:
         step_control, dt0 = diffrax.ConstantStepSize(), dt
 
-    def phase_solve(state, bounds):
+    def phase_solve(solver, state, bounds):
         t0, t1, phase = bounds
         t1 = jnp.where(startable, t1, t0)
         sol = diffrax.diffeqsolve(
@@ -245,8 +249,10 @@ def _simulate(
         stats = (_status_of(sol.result), sol.stats["num_steps"], sol.stats["num_rejected_steps"])
         return final, (saved, stats)
 
-    # One traced solve, scanned over the phases: [0, t_s] with phase 0, [t_s, t_final]
-    # with phase 1 (or a single phase). The right-hand side is compiled once.
+    # The phases: [0, t_s] with phase 0, [t_s, t_final] with phase 1 (or a single
+    # phase). With one solver for both, one traced solve is scanned over them and the
+    # right-hand side is compiled once; with a solver per phase, the two solves follow
+    # each other.
     if t_s is None:
         t_s_out = jnp.asarray(jnp.nan)
         bounds = (jnp.zeros(1), jnp.full(1, t_final), jnp.zeros(1))
@@ -255,7 +261,17 @@ def _simulate(
         t_s_out = jnp.asarray(t_s, dtype=jnp.float64)
         bounds = (jnp.stack([0.0, t_s_out]), jnp.stack([t_s_out, t_final]), jnp.array([0.0, 1.0]))
         phase_of = (ts > t_s_out).astype(jnp.float64)
-    final, (saved, (codes, steps, rejected)) = jax.lax.scan(phase_solve, state0, bounds)
+    if len(solvers) == 1 or t_s is None:
+        final, (saved, (codes, steps, rejected)) = jax.lax.scan(
+            lambda state, b: phase_solve(solvers[0], state, b), state0, bounds
+        )
+    else:
+        state, outs = state0, []
+        for k, solver in enumerate(solvers):
+            state, out = phase_solve(solver, state, jax.tree.map(lambda x: x[k], bounds))
+            outs.append(out)
+        final = state
+        saved, (codes, steps, rejected) = jax.tree.map(lambda *x: jnp.stack(x), *outs)
     pick = phase_of.astype(jnp.int32)
     z, zd, xs, _ = jax.tree.map(
         lambda x: jnp.where(startable, x[pick, jnp.arange(ts.shape[0])], jnp.nan), saved
@@ -296,6 +312,7 @@ def _simulate(
         status=status.astype(jnp.int32),
         num_steps=jnp.sum(steps),
         num_rejected=jnp.sum(rejected),
+        phase_steps=steps,
         t_switch=t_s_out,
     )
 
@@ -358,6 +375,45 @@ def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol
     return maneuver, controller, ts, t_final
 
 
+def _check_solver(name, solver):
+    if not isinstance(solver, diffrax.AbstractSolver):
+        raise ValueError(f"{name} = {solver!r}; expected a diffrax solver (e.g. diffrax.Tsit5())")
+
+
+def phase_solvers(controller, solver=None) -> tuple:
+    """The solver of each phase of ``controller``'s run: a tuple, one per phase.
+
+    ``solver`` ``None`` (the default) chooses by phase: ``diffrax.Tsit5()``, explicit,
+    everywhere, except after the switch to the composite LQR (the paper's
+    ``"composite"`` stabilizer), whose fast damped modes bound an explicit step long
+    after they have decayed: there :class:`StiffSwitch` takes explicit steps while they
+    are stable and implicit ones beyond (jaxflex/_solvers.py). The decoupled and
+    velocity stabilizers keep the inverse controller on, and their lightly damped
+    modes set the step for accuracy, so they keep Tsit5 (benchmarks/README.md).
+
+    One diffrax solver is used for every phase; a pair ``(before, after)`` gives each
+    phase of a switched law its own (a single-phase law uses ``before``).
+
+    Raises:
+        ValueError: ``solver`` is neither ``None``, a diffrax solver nor a pair of them.
+    """
+    two_phase = controller.switch_time() is not None
+    if solver is None:
+        inner = controller.inner if isinstance(controller, Prepared) else controller
+        if two_phase and getattr(inner, "stabilizer", None) == "composite":
+            return diffrax.Tsit5(), StiffSwitch()
+        return (diffrax.Tsit5(),)
+    if isinstance(solver, (tuple, list)):
+        if len(solver) != 2:
+            raise ValueError(f"solver = {solver!r}; expected a diffrax solver or a pair "
+                             "(before the switch, after the switch) of them")
+        for name, one in zip(("solver[0]", "solver[1]"), solver):
+            _check_solver(name, one)
+        return tuple(solver) if two_phase else (solver[0],)
+    _check_solver("solver", solver)
+    return (solver,)
+
+
 def simulate(
     robot: Robot,
     maneuver: Maneuver | tuple,
@@ -366,7 +422,7 @@ def simulate(
     *,
     n_save: int = 201,
     ts=None,
-    solver: diffrax.AbstractSolver | None = None,
+    solver: diffrax.AbstractSolver | tuple | None = None,
     rtol: float = 1e-7,
     atol: float = 1e-9,
     dt: float | None = None,
@@ -386,7 +442,9 @@ def simulate(
         t_final: end time, s.
         n_save: number of equally spaced save times in ``[0, t_final]``.
         ts: explicit save times (overrides ``n_save``), non-decreasing, in ``[0, t_final]``.
-        solver: a diffrax solver; default ``diffrax.Tsit5()``.
+        solver: ``None`` (default: chosen per phase, :func:`phase_solvers`), a diffrax
+            solver for every phase, or a pair ``(before, after)`` of them, one per
+            phase of a switched law.
         rtol, atol: tolerances of the adaptive step-size controller.
         dt: a fixed step, s (uses ``diffrax.ConstantStepSize``; ``rtol``/``atol`` unused).
         max_steps: step limit per phase.
@@ -406,10 +464,10 @@ def simulate(
     maneuver, controller, ts, t_final = _prepare_inputs(
         robot, maneuver, controller, t_final, n_save, ts, rtol, atol, dt, max_steps
     )
-    solver = diffrax.Tsit5() if solver is None else solver
+    solvers = phase_solvers(controller, solver)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     traj = (_simulate_top if at_top_level() else _simulate_jit)(
-        robot, maneuver, controller, t_final, ts, solver, rtol, atol, dt, int(max_steps),
+        robot, maneuver, controller, t_final, ts, solvers, rtol, atol, dt, int(max_steps),
         adjoint, running_cost,
     )
     if throw and is_concrete(traj.status) and int(traj.status) != Status.OK:
@@ -423,11 +481,25 @@ def simulate_batch(
     controller: AbstractController | Callable,
     t_final: float,
     *,
-    robot_axis: Any = None,
-    controller_axis: Any = None,
-    **kwargs,
+    robot_axis: int | None = None,
+    controller_axis: int | None = None,
+    n_save: int = 201,
+    ts=None,
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
+    solver: diffrax.AbstractSolver | tuple | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    dt: float | None = None,
+    running_cost: Callable | None = None,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    devices=None,
 ) -> Trajectory:
     """Simulate a batch of maneuvers with ``jax.vmap``; never raises for one sample.
+
+    Called at top level, the batch is spread over ``devices`` (default: every device
+    JAX sees; on a CPU jaxflex makes one device per core, jaxflex/_xla.py): each device
+    simulates its slice with its own solver loop. Called inside a caller's ``jit``,
+    ``vmap`` or ``grad`` it runs where the caller's program runs.
 
     Args:
         robot: one robot, or a batch of robots (leaves with a leading batch axis)
@@ -435,14 +507,18 @@ def simulate_batch(
         maneuvers: a :class:`Maneuver` whose leaves carry a leading batch axis (B,).
         controller: one controller, or batched when ``controller_axis=0``.
         t_final: end time, s.
-        **kwargs: as for :func:`simulate` (``n_save``, ``ts``, ``solver``, ...).
+        n_save, ts, solver, rtol, atol, dt, max_steps, adjoint, running_cost: as for
+            :func:`simulate`.
+        devices: the devices to spread the batch over (top level only); default
+            ``jax.devices()``.
 
     Returns:
         A :class:`Trajectory` whose leaves have a leading axis (B,); look at
         ``status`` per sample (:func:`status_message` explains each code).
     """
-    kwargs = dict(kwargs)
-    kwargs.pop("throw", None)
+    for name, axis in (("robot_axis", robot_axis), ("controller_axis", controller_axis)):
+        if axis not in (None, 0):
+            raise ValueError(f"{name} = {axis!r}; expected None (shared) or 0 (batched)")
     # Validate the shapes and values of one sample before compiling the batch.
     first = jax.tree.map(lambda x: x[0], maneuvers)
     sample_robot = robot if robot_axis is None else jax.tree.map(lambda x: x[0], robot)
@@ -450,23 +526,41 @@ def simulate_batch(
         lambda x: x[0], controller
     )
     _, sample_ctrl, ts, t_final = _prepare_inputs(
-        sample_robot, first, sample_ctrl, t_final, kwargs.get("n_save", 201), kwargs.get("ts"),
-        kwargs.get("rtol", 1e-7), kwargs.get("atol", 1e-9), kwargs.get("dt"),
-        kwargs.get("max_steps", DEFAULT_MAX_STEPS),
+        sample_robot, first, sample_ctrl, t_final, n_save, ts, rtol, atol, dt, max_steps
     )
     if controller_axis is None or not isinstance(controller, AbstractController):
         controller = sample_ctrl  # (a plain function is wrapped as OpenLoop)
-    solver = kwargs.get("solver") or diffrax.Tsit5()
-    adjoint = kwargs.get("adjoint") or diffrax.RecursiveCheckpointAdjoint()
-    return (_batch_top if at_top_level() else _batch_jit)(
-        robot, maneuvers, controller, t_final, ts, solver, kwargs.get("rtol", 1e-7),
-        kwargs.get("atol", 1e-9), kwargs.get("dt"), int(kwargs.get("max_steps", DEFAULT_MAX_STEPS)),
-        adjoint, kwargs.get("running_cost"), robot_axis, controller_axis,
-    )
+    solvers = phase_solvers(sample_ctrl, solver)
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    options = (t_final, ts, solvers, rtol, atol, dt, int(max_steps), adjoint, running_cost)
+    if not at_top_level():
+        return _batch_jit(robot, maneuvers, controller, options, robot_axis, controller_axis)
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty; expected at least one jax device")
+    if len(devices) == 1:
+        return _batch_top(robot, maneuvers, controller, options, robot_axis, controller_axis)
+    return _spread_batch(robot, maneuvers, controller, options, robot_axis, controller_axis,
+                         devices)
 
 
-def _batch(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, max_steps,
-           adjoint, running_cost, robot_axis, controller_axis):
+def solve_gains_then_vmap(one, robot, maneuvers, controller, robot_axis=None,
+                          controller_axis=None):
+    """``vmap`` of ``one(robot, maneuver, prepared_controller)`` over a batch, with the
+    controller's gains solved first, one sample at a time (``lax.map``).
+
+    The gains (the LQR: LAPACK solves) are solved sequentially because vmapped
+    (batched) LAPACK calls can deadlock jaxlib on a small CPU (jaxflex/_linalg.py); the
+    vmapped ``one`` gets a :class:`Prepared` controller, so it makes no LAPACK call.
+    ``robot`` and ``controller`` are shared (axis ``None``) or batched (axis 0);
+    ``maneuvers`` is always batched.
+    """
+    prepared = _solve_gains(robot, maneuvers, controller, robot_axis, controller_axis)
+    return _vmap_prepared(one, robot, maneuvers, controller, prepared, robot_axis,
+                          controller_axis)
+
+
+def _solve_gains(robot, maneuvers, controller, robot_axis, controller_axis):
     def index(tree, axis, i):
         if axis is None:
             return tree
@@ -476,19 +570,90 @@ def _batch(robot, maneuvers, controller, t_final, ts, solver, rtol, atol, dt, ma
         c = index(controller, controller_axis, i)
         return c.prepare(index(robot, robot_axis, i), index(maneuvers, 0, i))
 
-    # The controller's gains (the LQR: LAPACK solves) one sample at a time, then the
-    # vmapped simulation, which has no LAPACK call: vmapped (batched) LAPACK calls can
-    # deadlock jaxlib on a small CPU (see jaxflex/_linalg.py).
-    prepared = jax.lax.map(gains, jnp.arange(jax.tree.leaves(maneuvers)[0].shape[0]))
+    return jax.lax.map(gains, jnp.arange(jax.tree.leaves(maneuvers)[0].shape[0]))
 
-    def one(r, m, c, g):
-        return _simulate(r, m, Prepared(c, g), t_final, ts, solver, rtol, atol, dt,
-                         max_steps, adjoint, running_cost)
 
-    return eqx.filter_vmap(one, in_axes=(robot_axis, 0, controller_axis, 0))(
+def _vmap_prepared(one, robot, maneuvers, controller, prepared, robot_axis, controller_axis):
+    def sample(r, m, c, g):
+        return one(r, m, Prepared(c, g))
+
+    return eqx.filter_vmap(sample, in_axes=(robot_axis, 0, controller_axis, 0))(
         robot, maneuvers, controller, prepared
     )
 
 
+def _simulator(options):
+    t_final, ts, solvers, rtol, atol, dt, max_steps, adjoint, running_cost = options
+
+    def one(r, m, c):
+        return _simulate(r, m, c, t_final, ts, solvers, rtol, atol, dt, max_steps, adjoint,
+                         running_cost)
+
+    return one
+
+
+def _batch(robot, maneuvers, controller, options, robot_axis, controller_axis):
+    return solve_gains_then_vmap(_simulator(options), robot, maneuvers, controller,
+                                 robot_axis, controller_axis)
+
+
 _batch_jit = eqx.filter_jit(_batch)
 _batch_top = eqx.filter_jit(_batch, compiler_options=FORWARD_COMPILER_OPTIONS)  # see _simulate_top
+_gains_top = eqx.filter_jit(_solve_gains, compiler_options=FORWARD_COMPILER_OPTIONS)
+
+
+def _spread_batch(robot, maneuvers, controller, options, robot_axis, controller_axis,
+                  devices):
+    """The batch over several devices: the gains on the default device (one program,
+    no LAPACK call spread over the devices), then one vmapped simulation per device
+    (``shard_map``: each device runs its own solver loop, no per-step exchange). A
+    batch that does not divide by the device count is padded with its last sample."""
+    from jax.sharding import Mesh, NamedSharding
+
+    size = jax.tree.leaves(maneuvers)[0].shape[0]
+    prepared = _gains_top(robot, maneuvers, controller, robot_axis, controller_axis)
+    pad = -size % len(devices)
+
+    def padded(tree, axis):
+        if axis is None or pad == 0:
+            return tree
+        return jax.tree.map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+            if eqx.is_array(x) else x, tree)
+
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    args = (padded(robot, robot_axis), padded(maneuvers, 0), padded(controller, controller_axis),
+            padded(prepared, 0))
+    specs = _batch_specs(args, (robot_axis, 0, controller_axis, 0))
+    params, static = eqx.partition(args, eqx.is_array)
+    params = jax.tree.map(lambda x, spec: jax.device_put(x, NamedSharding(mesh, spec)),
+                          params, specs)
+    traj = _spread_top(eqx.combine(params, static), options, robot_axis, controller_axis, mesh)
+    return traj if pad == 0 else jax.tree.map(lambda x: x[:size], traj)
+
+
+def _batch_specs(args, axes):
+    """Per array leaf of ``args``: split over the batch (axis 0) or shared."""
+    from jax.sharding import PartitionSpec
+
+    params = eqx.filter(args, eqx.is_array)
+    return tuple(jax.tree.map(lambda _: PartitionSpec("batch") if ax == 0 else PartitionSpec(),
+                              p) for p, ax in zip(params, axes))
+
+
+def _spread(args, options, robot_axis, controller_axis, mesh):
+    from jax.sharding import PartitionSpec
+
+    params, static = eqx.partition(args, eqx.is_array)
+
+    def local(params):
+        robot, maneuvers, controller, prepared = eqx.combine(params, static)
+        return _vmap_prepared(_simulator(options), robot, maneuvers, controller, prepared,
+                              robot_axis, controller_axis)
+
+    specs = _batch_specs(args, (robot_axis, 0, controller_axis, 0))
+    return jax.shard_map(local, mesh=mesh, in_specs=(specs,),
+                         out_specs=PartitionSpec("batch"), check_vma=False)(params)
+
+
+_spread_top = eqx.filter_jit(_spread, compiler_options=FORWARD_COMPILER_OPTIONS)
