@@ -25,7 +25,8 @@ Drawing. The figure's axes and artists are made once; a redraw sets the artists'
 data. The axes keep their limits while a new run fits them (and fills a good part of
 them), so that a change reads against the last run; while they are kept, a redraw
 restores the drawn axes (frames, ticks, labels, titles) as a bitmap and draws only
-the curves and markers on it, as matplotlib's blitting does.
+the curves and markers on it, as matplotlib's blitting does. When the limits of some
+axes change, those axes alone are drawn anew on it.
 
 Latest wins. A change stores its settings in a single pending slot and, unless a
 simulation is running, starts one (in a worker thread, or in the caller's thread
@@ -583,7 +584,8 @@ class Explorer(widgets.VBox):
         the background alone: frames, ticks, tick labels, titles, grids. The limits
         are held between runs while the data fit them (:func:`_held_limits`), and a
         redraw whose limits are those of the background restores the background and
-        draws only the run's artists on it (matplotlib's blitting).
+        draws only the run's artists on it (matplotlib's blitting); where the limits
+        of some axes changed, those are drawn anew on it first (:meth:`_redraw_axes`).
         """
         import matplotlib as mpl
         from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -678,6 +680,14 @@ class Explorer(widgets.VBox):
             artist.set_animated(True)
         self._limits: dict = {}
         self._magnification = None
+        # The empty figure: what the area of an axes drawn anew is reset to.
+        for a in ax.values():
+            a.set_visible(False)
+        fig.canvas.draw()
+        self._empty = fig.canvas.copy_from_bbox(fig.bbox)
+        for a in ax.values():
+            a.set_visible(True)
+        self._extents: dict = {}  # each axes' extents as last drawn, pixels
         self._background = None
         self._background_key = None
 
@@ -758,11 +768,17 @@ class Explorer(widgets.VBox):
                                       [0.0] if inverse else empty)
             limits["eigenvalues"] = _eig_limits(eig, -s.lambda_e if inverse else None)
             self._set_snapshots(run)
-        key = (*(limits.get(name) for name in self._axes), self._title.get_text(),
-               self._factor.get_text())
+        # What the background shows: each axes' limits (the snapshots' with their
+        # magnification, a text inside them), then the figure's title.
+        key = (*((limits.get(name), self._factor.get_text()) if name == "snapshots"
+                 else limits.get(name) for name in self._axes), self._title.get_text())
         canvas = self._figure.canvas
         if key != self._background_key:
-            for name, lim in zip(self._axes, key[:len(self._axes)]):
+            old = self._background_key
+            changed = [name for k, name in enumerate(self._axes)
+                       if old is None or key[k] != old[k]]
+            for name in changed:
+                lim = limits.get(name)
                 if lim is not None:
                     a = self._axes[name]
                     if name == "snapshots":  # equal scales in x and y
@@ -771,7 +787,13 @@ class Explorer(widgets.VBox):
                                             / (box.width * self._figure.get_figwidth()))
                     a.set_xlim(*lim[0])
                     a.set_ylim(*lim[1])
-            canvas.draw()  # the background: the animated artists are left out
+            if old is not None and key[-1] == old[-1] and len(changed) < len(self._axes):
+                self._redraw_axes(changed)
+            else:
+                canvas.draw()  # the background: the animated artists are left out
+                renderer = canvas.get_renderer()
+                self._extents = {name: a.get_tightbbox(renderer)
+                                 for name, a in self._axes.items()}
             self._background = canvas.copy_from_bbox(self._figure.bbox)
             self._background_key = key
         else:
@@ -788,6 +810,36 @@ class Explorer(widgets.VBox):
         buf = io.BytesIO()
         rgba.convert("RGB").save(buf, format="png", compress_level=1)
         self.image.value = buf.getvalue()
+
+    def _redraw_axes(self, names) -> None:
+        """Draw the axes ``names`` anew on the drawn background (their limits changed),
+        leaving the others as drawn. The area of each, the union of its extents before
+        and after, is first reset to the empty figure; an axes whose extents meet a
+        reset area is drawn anew as well."""
+        from matplotlib.transforms import Bbox
+
+        canvas = self._figure.canvas
+        renderer = canvas.get_renderer()
+        width, height = canvas.get_width_height(physical=True)
+        boxes = {name: Bbox.union([self._extents[name], self._axes[name].get_tightbbox(
+            renderer)]).padded(3) for name in names}
+        grown = True
+        while grown:  # the neighbours whose drawing a reset would cut into
+            grown = False
+            for name, extent in self._extents.items():
+                if name not in boxes and any(extent.overlaps(b) for b in boxes.values()):
+                    boxes[name] = extent.padded(3)
+                    grown = True
+        canvas.restore_region(self._background)
+        for box in boxes.values():
+            x0, x1 = max(int(box.x0), 0), min(math.ceil(box.x1), width)
+            top, bottom = max(int(height - box.y1), 0), min(math.ceil(height - box.y0), height)
+            # (bbox in pixels from the top left; xy places the whole saved region)
+            canvas.restore_region(self._empty, bbox=(x0, top, x1, bottom), xy=(0, 0))
+        for name in self._axes:  # in the figure's order, as a full draw
+            if name in boxes:
+                self._axes[name].draw(renderer)
+                self._extents[name] = self._axes[name].get_tightbbox(renderer)
 
     def _snapshot_rows(self, run: Run):
         """The finite save times of ``run``, its finite coordinates and the indices of

@@ -161,6 +161,16 @@ def test_a_redraw_on_the_drawn_background_equals_a_full_draw(explorer, monkeypat
     explorer._draw(explorer.result)
     assert len(full_draws) == 1 and explorer.png() == kept
     explorer.controls["lambda_e"].value = value
+    # Limits that change: the axes concerned are drawn anew on the background, and the
+    # picture is again the one a full draw makes.
+    drawn = explorer._background_key
+    explorer.controls["payload"].value = 4.0
+    assert explorer.result.ok and explorer._background_key != drawn and len(full_draws) == 1
+    kept = explorer.png()
+    explorer._background_key = None
+    explorer._draw(explorer.result)
+    assert len(full_draws) == 2 and explorer.png() == kept
+    explorer.controls["payload"].value = 1.0
 
 
 def test_a_new_stabilizer_compiles_once_and_then_only_values_change(explorer):
