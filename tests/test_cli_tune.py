@@ -29,6 +29,7 @@ def tuned(tmp_path_factory):
     return out, first
 
 
+@pytest.mark.slow
 def test_tune_writes_its_outputs_and_lowers_the_loss(tuned):
     out, _ = tuned
     for name in ("tuned.json", "history.csv", "holdout.json", "holdout.csv",
@@ -47,6 +48,7 @@ def test_tune_writes_its_outputs_and_lowers_the_loss(tuned):
     assert set(holdout["designs"]["tuned"]) >= {"loss", "settling_time", "peak_tip", "peak_u"}
 
 
+@pytest.mark.slow
 def test_resume_computes_only_the_remaining_steps(tuned):
     out, first = tuned
     rows = (out / "history.csv").read_text().splitlines()
@@ -56,6 +58,7 @@ def test_resume_computes_only_the_remaining_steps(tuned):
     assert data["steps"] == STEPS + 2
 
 
+@pytest.mark.slow
 def test_montecarlo_runs_the_tuned_gains(tuned, tmp_path, capsys):
     out, _ = tuned
     mc = tmp_path / "mc"

@@ -82,6 +82,7 @@ def _envelope(ts, w, t0, t1):
 
 
 # --------------------------------------------------------------- inverse control alone
+@pytest.mark.slow
 def test_inverse_control_alone_tracks_exactly_while_links_vibrate(runs):
     traj = runs("none")
     assert int(traj.status) == jf.Status.OK
@@ -100,6 +101,7 @@ def test_inverse_control_alone_tracks_exactly_while_links_vibrate(runs):
 
 
 # ------------------------------------------------------------------- the stabilizers
+@pytest.mark.slow
 @pytest.mark.parametrize("stabilizer", ["decoupled", "velocity"])
 def test_stabilizer_keeps_exact_tracking_and_damps_vibration(runs, stabilizer):
     traj = runs(stabilizer)
@@ -125,6 +127,7 @@ def test_stabilizer_keeps_exact_tracking_and_damps_vibration(runs, stabilizer):
     assert_matches_baseline(traj, stabilizer, T_BASELINE)
 
 
+@pytest.mark.slow
 def test_stabilizers_leave_the_inverse_phase_unchanged(runs):
     """Before t_s every stabilizer runs the same inverse controller: same trajectory."""
     a, b = runs("none"), runs("decoupled")
@@ -152,6 +155,7 @@ def test_composite_closed_loop_eigenvalues_in_open_left_half_plane(robot, maneuv
     np.testing.assert_allclose(np.sort_complex(E), np.sort_complex(E_ref), rtol=1e-7, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_composite_alone_converges(runs, maneuver):
     traj = runs("composite_only")
     assert int(traj.status) == jf.Status.OK
@@ -261,6 +265,7 @@ def test_velocity_feedback_lyapunov_function_never_increases_with_E21_zero():
     assert np.diff(W[~after]).max() > 0
 
 
+@pytest.mark.slow
 def test_velocity_feedback_energy_balance_on_the_paper_robot(runs, robot):
     """With ``E21 != 0`` (two links) docs/model.md's argument does not apply as such.
 

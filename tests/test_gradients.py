@@ -166,6 +166,7 @@ def closed_loop():
     return get
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stabilizer, group", CHECKS)
 def test_loss_gradient_matches_finite_differences(closed_loop, stabilizer, group):
     params, value_and_grad, loss0, g = closed_loop(stabilizer)
@@ -185,6 +186,7 @@ def test_loss_gradient_matches_finite_differences(closed_loop, stabilizer, group
     assert abs(analytic - fd) <= RTOL_LOSS_FD * abs(fd), (stabilizer, group, analytic, fd)
 
 
+@pytest.mark.slow
 def test_terms_from_the_weight_gradient_sum_to_the_loss(closed_loop):
     """The breakdown read off ``d loss / d weights`` adds up to the loss."""
     robot, maneuver, weights = tiny_problem()
@@ -196,6 +198,7 @@ def test_terms_from_the_weight_gradient_sum_to_the_loss(closed_loop):
     np.testing.assert_allclose(sum(float(v) for v in terms.values()), float(loss), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_batch_loss_is_the_mean_of_self_contained_single_losses(closed_loop):
     """A batch solves its LQR gains one sample at a time and passes them in
     (``jaxflex.Prepared``); each sample alone, solving its own gains inside

@@ -75,6 +75,7 @@ def test_singular_matrix_is_reported_by_det():
     assert np.all(np.isfinite(np.asarray(x)))
 
 
+@pytest.mark.slow
 def test_vmap_and_grad_agree_with_lapack():
     rng = np.random.default_rng(3)
     A = jnp.asarray(rng.standard_normal((4, 5, 5)) + 3 * np.eye(5))
@@ -112,6 +113,7 @@ def test_matvec_matches_numpy():
     np.testing.assert_allclose(matvec(A, x), A @ x, rtol=1e-14, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_custom_derivatives_of_the_solves_match_lapack_and_finite_differences():
     # spd_solve and lu_solve define their derivative as a solve (custom_jvp). Check
     # reverse mode against LAPACK's autodiff, forward mode against central

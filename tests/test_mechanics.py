@@ -297,6 +297,7 @@ def _com_drift(run):
     return np.max(np.linalg.norm(dev, axis=1)) / (np.linalg.norm(v) * run["ts"][-1])
 
 
+@pytest.mark.slow
 def test_energy_and_momenta_conserved_without_input(free_runs):
     run = free_runs["free"]
     E = run["E"]
@@ -306,6 +307,7 @@ def test_energy_and_momenta_conserved_without_input(free_runs):
     assert _com_drift(run) < DRIFT_COM
 
 
+@pytest.mark.slow
 def test_momenta_conserved_under_joint_torques(free_runs):
     run = free_runs["joint"]
     assert np.ptp(run["E"]) > 1e-3 * run["E"][0]  # the joint torques do work ...
@@ -359,6 +361,7 @@ def test_rigid_forward_dynamics_against_newton_euler(n_links):
         assert _rel(zdd, R.newton_euler_accelerations(p, z, zd, u)) < RTOL_RIGID_ACC
 
 
+@pytest.mark.slow
 def test_rigid_simulation_against_newton_euler():
     robot = jf.Robot.paper(2, 0, hub_mass=0.1)
     p = R.paper_params(2, 0, hub_mass=0.1)

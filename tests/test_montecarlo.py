@@ -153,6 +153,7 @@ def test_bad_arguments_raise_before_compiling():
 
 
 # ---------------------------------------------------------------------------- results
+@pytest.mark.slow
 def test_statuses_failures_and_summary(result):
     assert result.n == N
     bad = ~result.ok
@@ -198,6 +199,7 @@ def test_statuses_failures_and_summary(result):
     json.dumps(s, allow_nan=False)  # JSON-ready
 
 
+@pytest.mark.slow
 def test_samples_lie_in_the_scatter(result):
     nominal = jf.Maneuver.paper()
     dy0 = np.asarray(result.samples.maneuver.y0) - np.asarray(nominal.y0)
@@ -216,6 +218,7 @@ def test_samples_lie_in_the_scatter(result):
     assert np.all(np.isnan(result.tip_deflection[~np.isfinite(result.samples.robot.EI[:, 0])]))
 
 
+@pytest.mark.slow
 def test_same_seed_same_results_whatever_chunk_and_devices(result, two_devices):
     """monte_carlo's "Determinism" guarantee, exactly: the samples are bitwise the same
     everywhere; on one device the statuses and step counts are bitwise the same whatever
@@ -251,6 +254,7 @@ def test_same_seed_same_results_whatever_chunk_and_devices(result, two_devices):
     assert np.all(np.abs(two - steps) <= 0.02 * steps)
 
 
+@pytest.mark.slow
 def test_another_seed_reuses_the_compiled_program(result):
     again = run(chunk=N, seed=SEED + 1, batch_max_steps=BATCH_CAP)
     assert again.summary["timing"]["compile_s"] < 1.0  # cache hit: nothing recompiled
@@ -258,6 +262,7 @@ def test_another_seed_reuses_the_compiled_program(result):
 
 
 # ------------------------------------------------------------------------ plots, files
+@pytest.mark.slow
 def test_plots(result):
     from matplotlib.figure import Figure
 
@@ -274,6 +279,7 @@ def test_plots(result):
         plot_metric_histograms(result, ["no_such_metric"])
 
 
+@pytest.mark.slow
 def test_save_npz(result, tmp_path):
     save_npz(result, tmp_path / "r.npz")
     data = np.load(tmp_path / "r.npz")
@@ -284,6 +290,7 @@ def test_save_npz(result, tmp_path):
     assert list(data["reasons"]) == list(result.reasons)
 
 
+@pytest.mark.slow
 def test_cli(result, tmp_path, monkeypatch, capsys):
     from jaxflex import _montecarlo
 

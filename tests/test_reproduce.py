@@ -62,6 +62,7 @@ def baseline():
     return {name: baseline_run(name, ts) for name in ("none", "composite")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["none", "composite"])
 def test_experiment_trajectories_match_the_scipy_baseline(reproduction, baseline, name):
     """The experiment's whole trajectory (run again: the reproduction's compiled program)
@@ -78,6 +79,7 @@ def test_experiment_trajectories_match_the_scipy_baseline(reproduction, baseline
                                np.abs(traj.y - traj.y_ref)[traj.ts > 5.0].max(0), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_files_written(reproduction):
     out, summary = reproduction
     assert (out / "summary.json").is_file() and (out / "summary.md").is_file()
@@ -93,6 +95,7 @@ def test_files_written(reproduction):
     assert not list(out.glob(".jaxflex-write-test-*"))  # the write probe is cleaned up
 
 
+@pytest.mark.slow
 def test_summary_json_matches_return_value_and_has_the_keys(reproduction):
     out, summary = reproduction
     loaded = json.loads((out / "summary.json").read_text())
@@ -111,6 +114,7 @@ def test_summary_json_matches_return_value_and_has_the_keys(reproduction):
     assert loaded["n_save"] == N_SAVE
 
 
+@pytest.mark.slow
 def test_summary_values_are_the_papers_findings(reproduction, baseline):
     _, s = reproduction
     e = s["experiments"]
@@ -156,6 +160,7 @@ def test_summary_values_are_the_papers_findings(reproduction, baseline):
                                    rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_summary_md_is_readable(reproduction):
     out, _ = reproduction
     md = (out / "summary.md").read_text()
@@ -173,6 +178,7 @@ def test_settle_time():
     assert _settle_time(ts, np.array([0.5, 0.5, 0.5, 0.5, 0.5, 2.0])) is None
 
 
+@pytest.mark.slow
 def test_experiment_controller_is_the_paper_controller():
     """The five-in-one controller gives each experiment's library law, both phases."""
     robot, man = jf.Robot.paper(), jf.Maneuver.paper()

@@ -204,6 +204,7 @@ def _simulate(p, z0, zd0, u, t1):
     return sol
 
 
+@pytest.mark.slow
 def test_energy_and_momentum_conserved(p):
     z0, zd0 = _moving_state(p)
     n = p["n"]

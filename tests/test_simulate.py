@@ -56,6 +56,7 @@ def switched(setup):
     return get
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("t_switch", [0.0, 1.0, T_FINAL])
 def test_switch_anywhere_in_range(setup, switched, t_switch):
     robot = setup[0]
@@ -80,6 +81,7 @@ def test_switch_anywhere_in_range(setup, switched, t_switch):
     assert np.all(gap > 1e3 * TOL_SAME_LAW), gap  # measured 1.7e-4 m or more
 
 
+@pytest.mark.slow
 def test_fixed_step_matches_the_adaptive_solution(setup, switched):
     robot, maneuver, ctrl = setup
     adaptive = switched(1.0)
@@ -95,6 +97,7 @@ def test_fixed_step_matches_the_adaptive_solution(setup, switched):
                                atol=1e-5 * np.abs(adaptive.u).max())
 
 
+@pytest.mark.slow
 def test_batch_reports_a_bad_sample_and_keeps_the_others(setup):
     robot, maneuver, ctrl = setup
     one = jf.Maneuver(maneuver.y0, maneuver.y_target, maneuver.tau, jnp.zeros(robot.nq),
@@ -185,6 +188,7 @@ def test_status_message_rejects_an_unknown_code(bad):
         jf.status_message(bad)
 
 
+@pytest.mark.slow
 def test_import_sets_the_xla_settings_unless_told_otherwise():
     """``jaxflex.configure()`` adds jaxflex's XLA:CPU flag, and ``import jaxflex`` picks the
     forward programs' compiler options for a jaxlib it knows them in; a user's own

@@ -51,6 +51,7 @@ def runs(tmp_path_factory):
             "dir_full": d_full, "dir_cut": d_cut}
 
 
+@pytest.mark.slow
 def test_short_run_lowers_the_loss(runs):
     hist = runs["full"].history
     assert [r["step"] for r in hist] == list(range(1, STEPS + 1))
@@ -63,6 +64,7 @@ def test_short_run_lowers_the_loss(runs):
         np.testing.assert_allclose(sum(r[k] for k in tn.TERMS), r["loss"], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(runs):
     full, resumed = runs["full"], runs["resumed"]
     assert resumed.step == STEPS
@@ -77,6 +79,7 @@ def test_resume_continues_exactly(runs):
         [[r[k] for k in keys] for r in resumed.history]
 
 
+@pytest.mark.slow
 def test_checkpoint_from_another_configuration_is_refused(runs):
     other = make_tuner(seed=4)
     with pytest.raises(tn.CheckpointError, match="another configuration"):
@@ -94,6 +97,7 @@ def test_resume_without_a_checkpoint_is_refused(tmp_path):
         make_tuner().run(1, resume=True)
 
 
+@pytest.mark.slow
 def test_tuned_gains_in_paper_terms_round_trip(runs, tmp_path):
     robot = tiny_problem()[0]
     params = runs["full"].params
@@ -230,6 +234,7 @@ def test_plots_return_figures():
     assert isinstance(plot_maneuver_comparison(Traj(), Traj()), Figure)
 
 
+@pytest.mark.slow
 def test_tuned_result_is_a_paper_controller(runs):
     """The tuned controller is an ordinary jaxflex controller, t_s inside its bounds."""
     robot, maneuver, _ = tiny_problem()
@@ -239,6 +244,7 @@ def test_tuned_result_is_a_paper_controller(runs):
 
 
 # ----------------------------------------------------------------------------- objective
+@pytest.mark.slow
 def test_default_objective_scores_the_untuned_design_as_its_term_count():
     """The normalized objective: every scored term of the untuned design is 1, the limit
     term (held to its own peaks) exactly 0, so its loss is the number of scored terms."""
@@ -280,6 +286,7 @@ def test_normalized_weights_leave_out_exact_terms():
                                "terminal": 1.0}, u_limit=1.0, t_from=0.0)
 
 
+@pytest.mark.slow
 def test_lambda_e_is_tuned_only_with_initial_errors(runs):
     robot, maneuver, _ = tiny_problem()
     assert tn.has_initial_errors(robot, maneuver, SCATTER, 1)  # its zd0 is off the reference
@@ -294,6 +301,7 @@ def test_lambda_e_is_tuned_only_with_initial_errors(runs):
         make_tuner().init_params.log_lambda_e)
 
 
+@pytest.mark.slow
 def test_batches_are_the_monte_carlo_samples():
     """Sample j >= 1 of the batch of step t is monte_carlo's sample t (B - 1) + j - 1."""
     robot, maneuver, _ = tiny_problem()
@@ -318,6 +326,7 @@ def test_batches_are_the_monte_carlo_samples():
 
 
 # ----------------------------------------------------------------------------- gains files
+@pytest.mark.slow
 def test_malformed_or_mismatched_gains_files_are_refused(runs, tmp_path):
     robot = tiny_problem()[0]
     good = tmp_path / "good.json"
