@@ -55,7 +55,7 @@ def run(args) -> int:
 
     matplotlib.use("Agg")  # files only; never a window
 
-    from ._reproduce import reproduce
+    from ..plot._reproduce import reproduce
 
     # reproduce() checks the folder and the options before compiling anything; a
     # mistake there is a ValueError, which jaxflex.cli.main prints as one line.
