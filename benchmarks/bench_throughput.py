@@ -20,6 +20,14 @@ Examples::
     python benchmarks/bench_throughput.py --sizes 1,16,256 --solvers tsit5,dopri5,fixed
     python benchmarks/bench_throughput.py --sizes 256 --modes vmap,map --scatter
     python benchmarks/bench_throughput.py --sizes 4096 --solvers tsit5 --json out.json
+    python benchmarks/bench_throughput.py --sizes 1,16,256 --solvers tsit5,default --peer
+    python benchmarks/bench_throughput.py --sizes 1 --solvers tsit5,default \
+        --count composite,decoupled,velocity --no-scipy
+
+``--peer`` times the Numba peer (benchmarks/numba_peer.py: the same maneuver, SciPy's
+RK45 step control, by hand) at each batch size just before jaxflex's run, in the same
+process; ``--count`` counts the right-hand-side evaluations and Jacobians per phase of
+one maneuver at run time.
 """
 
 from __future__ import annotations
@@ -104,7 +112,10 @@ class Timer:
 
 SOLVERS = {
     # name: (solver factory, simulate kwargs)
+    "default": (lambda d: None, dict(rtol=1e-6, atol=1e-9)),  # jaxflex's choice per phase
+    "default7": (lambda d: None, dict(rtol=1e-7, atol=1e-9)),  # ... at simulate's tolerances
     "tsit5": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9)),
+    "tsit5-7": (lambda d: d.Tsit5(), dict(rtol=1e-7, atol=1e-9)),
     "dopri5": (lambda d: d.Dopri5(), dict(rtol=1e-6, atol=1e-9)),
     "fixed": (lambda d: d.Tsit5(), dict(dt=1e-3)),  # fixed-step Tsit5, dt = 1 ms
     "fixed4": (lambda d: d.Tsit5(), dict(dt=4e-3)),  # fixed-step Tsit5, dt = 4 ms
@@ -225,6 +236,87 @@ def scipy_reference(t_final=20.0, n_save=201, rtol=1e-6, atol=1e-9, repeats=1):
     return best
 
 
+def load_peer(threads):
+    """The Numba peer (benchmarks/numba_peer.py), its model and a compiled first call."""
+    import numba
+    import numba_peer as peer
+
+    numba.set_num_threads(threads)
+    mdl, P, C, x0 = peer.setup()
+    ts = np.linspace(0.0, 20.0, 201)
+    with Timer() as t:
+        peer.run_numba(mdl, P, C, x0, ts)
+        peer.maneuver_batch(np.tile(x0, (2, 1)), ts, 5.0, 20.0, 1e-6, 1e-9, P, C,
+                            np.zeros((2, ts.size, x0.size)), mdl["nrow"],
+                            np.zeros((2, 3), np.int64))
+    return peer, (mdl, P, C, x0, ts), dict(compile_wall=t.wall, compile_cpu=t.cpu,
+                                           threads=numba.get_num_threads())
+
+
+def time_peer(peer, model, size, repeats):
+    """One maneuver (size 1) or ``size`` copies in parallel (prange), as the jaxflex batch."""
+    mdl, P, C, x0, ts = model
+    best = None
+    for _ in range(repeats):
+        if size == 1:
+            Z, (nfev, acc, rej), wall, cpu = peer.run_numba(mdl, P, C, x0, ts)
+            stats = np.array([[nfev, acc, rej]])
+        else:
+            ys = np.zeros((size, ts.size, x0.size))
+            stats = np.zeros((size, 3), np.int64)
+            with Timer() as t:
+                peer.maneuver_batch(np.tile(x0, (size, 1)), ts, 5.0, 20.0, 1e-6, 1e-9, P, C, ys,
+                                    mdl["nrow"], stats)
+            wall, cpu = t.wall, t.cpu
+        if best is None or wall < best["run_wall"]:
+            best = dict(run_wall=wall, run_cpu=cpu, nfev=int(stats[0, 0]),
+                        steps=int(stats[0, 1] + stats[0, 2]))
+    return dict(best, batch=size, maneuvers_per_s_wall=size / best["run_wall"],
+                maneuvers_per_s_cpu=size / best["run_cpu"],
+                us_per_rhs_cpu=1e6 * best["run_cpu"] / best["nfev"] / size)
+
+
+def count_work(stabilizer, solver_name, t_final=20.0):
+    """RHS evaluations and Jacobians of one maneuver, per phase, counted at run time: the
+    closed loop and the StiffSwitch Jacobian report each call through a debug callback
+    (a separate, uncached program; a Jacobian's own evaluation is counted apart)."""
+    import diffrax
+    import jax
+
+    import jaxflex as jf
+    from jaxflex import _simulate, _solvers
+
+    counts = {"rhs": [0, 0], "jacobian": [0, 0]}
+
+    def bump(kind, phase):
+        counts[kind][int(phase > 0.5)] += 1
+
+    original_loop, original_jac = _simulate.closed_loop, _solvers._jacobian
+
+    def counted_loop(controller, phase, *a):
+        jax.debug.callback(lambda ph: bump("rhs", ph), phase)
+        return original_loop(controller, phase, *a)
+
+    def counted_jac(f, t, y):
+        jax.debug.callback(lambda: bump("jacobian", 1.0))
+        jac = original_jac(f, t, y)
+        return jac
+
+    robot, maneuver, controller = paper_problem(stabilizer)
+    make, kw = SOLVERS[solver_name]
+    _simulate.closed_loop, _solvers._jacobian = counted_loop, counted_jac
+    try:
+        traj = jax.jit(lambda: jf.simulate(robot, maneuver, controller, t_final, throw=False,
+                                           solver=make(diffrax), **kw))()
+        jax.block_until_ready(traj)
+    finally:
+        _simulate.closed_loop, _solvers._jacobian = original_loop, original_jac
+    # Each Jacobian's forward pass runs the closed loop once more: counted under "rhs".
+    rhs = [r - j for r, j in zip(counts["rhs"], counts["jacobian"])]
+    return dict(stabilizer=stabilizer, solver=solver_name, rhs=rhs, jacobians=counts["jacobian"],
+                steps=np.asarray(traj.phase_steps).tolist(), status=int(traj.status))
+
+
 def bench(args) -> dict:
     import jax
 
@@ -242,8 +334,24 @@ def bench(args) -> dict:
         print(f"scipy baseline: wall {base['wall_time']:.3f} s  cpu {base['cpu_time']:.3f} s  "
               f"nfev {base['nfev']}", flush=True)
 
+    peer = None
+    if args.peer:
+        peer, model, info = load_peer(args.peer_threads)
+        out["peer"] = dict(info, runs=[])
+        print("numba peer:", json.dumps(info), flush=True)
+
+    for stabilizer in args.count:
+        for solver in args.solvers:
+            rec = count_work(stabilizer, solver)
+            out.setdefault("counts", []).append(rec)
+            print("count:", json.dumps(rec), flush=True)
+
     for solver in args.solvers:
         for size in args.sizes:
+            if peer is not None:  # interleaved: the peer's run just before jaxflex's
+                rec = time_peer(peer, model, size, args.repeats if size <= 16 else args.big_repeats)
+                out["peer"]["runs"].append(dict(rec, before_solver=solver))
+                print("peer:", json.dumps(rec), flush=True)
             for mode in args.modes if size > 1 else ["vmap"]:
                 run, info = build_batched(robot, maneuver, controller, solver, size, mode=mode)
                 reps = args.repeats if size <= 16 else args.big_repeats
@@ -326,6 +434,15 @@ def main(argv=None):
                     help="monte_carlo chunk (default: the whole batch in one chunk); the "
                          "chunk is spread over every device JAX sees, e.g. with "
                          "XLA_FLAGS=--xla_force_host_platform_device_count=2")
+    ap.add_argument("--peer", action="store_true",
+                    help="time the Numba peer (benchmarks/numba_peer.py) at each size, "
+                         "interleaved with jaxflex's runs (needs the bench extra)")
+    ap.add_argument("--peer-threads", type=int, default=os.cpu_count(),
+                    help="threads of the peer's parallel batch (default: every core)")
+    ap.add_argument("--count", default="",
+                    help="comma-separated stabilizers (composite,decoupled,velocity) whose "
+                         "right-hand-side evaluations and Jacobians per phase are counted, "
+                         "B = 1, per solver setting")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     add_cache_option(ap)
     args = ap.parse_args(argv)
@@ -333,6 +450,7 @@ def main(argv=None):
     args.sizes = [int(s) for s in args.sizes.split(",") if s]
     args.solvers = [s for s in args.solvers.split(",") if s]
     args.modes = [s for s in args.modes.split(",") if s]
+    args.count = [s for s in args.count.split(",") if s]
     import jaxflex  # noqa: F401  (float64)
 
     out = bench(args)
