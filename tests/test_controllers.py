@@ -230,6 +230,7 @@ def _lyapunov_terms(robot, traj):
     return W, dW, P21, P22
 
 
+@pytest.mark.slow
 def test_velocity_feedback_lyapunov_function_never_increases_with_E21_zero():
     """One flexible link: no joint torque acts on a deflected tip slope, so ``E21 = 0``.
 

@@ -436,6 +436,7 @@ def test_failure_under_jit_is_not_silent(args):
     _assert_fails_loudly(lambda: lqr_jit(*args), "CARE solve failed")
 
 
+@pytest.mark.slow
 def test_failure_under_jit_raises_in_raise_mode():
     """The same failure in a fresh interpreter with ``EQX_ON_ERROR=raise``: the run-time
     check raises with its message (the in-process tests run in jaxflex's ``nan`` mode)."""

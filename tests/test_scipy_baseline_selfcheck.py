@@ -257,6 +257,7 @@ def test_s_curve():
             np.testing.assert_allclose(a, b, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_inverse_controller_tracks(p):
     res = sb.run_paper("none", t_final=10.0, p=p)
     assert np.max(np.abs(res["err"])) < 1e-5

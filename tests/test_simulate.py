@@ -114,6 +114,7 @@ def test_batch_reports_a_bad_sample_and_keeps_the_others(setup):
         np.testing.assert_allclose(out.z[k], single.z, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_step_limit_raises_alone(setup):
     robot, maneuver, ctrl = setup
     with pytest.raises(jf.SimulationError, match="max_steps"):
