@@ -36,7 +36,7 @@ matplotlib.use("Agg")
 DEG = np.pi / 180
 HORIZONS = (3.0, 4.0)  # the explorer starts at 3 s; 4 s is never simulated here
 N_SAVE = 31
-MAX_STEPS = 2000  # the nominal run takes a few hundred; the stiffest designs do not fit
+MAX_STEPS = 2000  # the nominal run takes a few hundred
 
 
 class _Traces:
@@ -63,8 +63,8 @@ def tiny():
 
 def make(**kwargs):
     robot, maneuver = tiny()
-    return jf.explore(robot, maneuver, horizons=HORIZONS, n_save=N_SAVE, max_steps=MAX_STEPS,
-                      **{"sync": True, **kwargs})
+    return jf.explore(robot, maneuver, horizons=HORIZONS,
+                      **{"n_save": N_SAVE, "max_steps": MAX_STEPS, "sync": True, **kwargs})
 
 
 @pytest.fixture(scope="module")
@@ -194,21 +194,16 @@ def test_bad_combinations_are_messages(explorer):
     assert "beyond the horizon" in run.message and run.trajectory is None
     assert "beyond the horizon" in explorer.message.value
 
-    # Weights so large the loop is stiffer than the step limit allows: the solver's status.
-    before = TRACES.count
-    with explorer.hold():
-        explorer.controls["t_switch"].value = 1.5
-        explorer.controls["log_q"].value = 3.0
-        explorer.controls["log_r"].value = -3.0
-    assert TRACES.count == before
-    run = explorer.result
+    # A run that stops early shows the solver's status: a step limit below what the
+    # nominal run takes (its own compiled program: max_steps is static).
+    short = make(max_steps=50)
+    run = short.result
     assert int(run.trajectory.status) == jf.Status.MAX_STEPS
     assert jf.status_message(jf.Status.MAX_STEPS) in run.message
-    assert "step limit" in explorer.message.value
+    assert "step limit" in short.message.value
 
     with explorer.hold():
-        explorer.controls["log_q"].value = 0.0
-        explorer.controls["log_r"].value = 0.0
+        explorer.controls["t_switch"].value = 1.5
     assert explorer.result.ok and explorer.message.value == ""
 
     # Q = 0 leaves the undamped modes and the free-flying drift out of the cost: the
