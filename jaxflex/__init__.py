@@ -68,6 +68,7 @@ from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
 from ._simulate import simulate_batch as simulate_batch
 from ._simulate import status_message as status_message
+from ._solvers import StiffSwitch as StiffSwitch
 
 # Loaded on first use (they need matplotlib, or ipywidgets for the explorer).
 _LAZY = {
