@@ -121,7 +121,7 @@ def test_non_finite_update_is_skipped_and_logged(caplog):
     before = tuner.params
 
     def bad(params, batch):
-        terms = {k: jnp.nan for k in tn.TERMS}
+        terms = {k: jnp.nan for k in (*tn.TERMS, "limit_excess")}
         aux = {"losses": jnp.array([jnp.nan, 1.0]), "status": jnp.array([2, 0])}
         return jnp.nan, terms, jax.tree.map(jnp.zeros_like, params), aux
 
