@@ -7,7 +7,7 @@ import subprocess
 import sys
 import textwrap
 
-import equinox._config
+import equinox._errors
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -395,12 +395,13 @@ def test_shape_errors_raised_under_jit():
 def _assert_fails_loudly(fn, message):
     """A run-time solver failure under ``jit`` is never a silent wrong number.
 
-    What it becomes depends on equinox's ``EQX_ON_ERROR``, read when equinox is first
-    imported (jaxflex asks for ``nan``, see ``jaxflex/__init__.py``): ``raise`` gives an
+    What it becomes depends on equinox's error mode, which its checks read from
+    ``equinox._errors.EQX_ON_ERROR`` (``jaxflex.configure()``, which conftest calls, asks
+    for ``nan``): ``raise`` gives an
     error with ``message`` (JAX re-raises the callback error as RuntimeError or
     ValueError depending on the path); ``nan`` makes every entry of the result NaN.
     """
-    mode = equinox._config.EQX_ON_ERROR  # the mode equinox actually uses in this process
+    mode = equinox._errors.EQX_ON_ERROR  # the mode equinox's checks use in this process
     if mode == "nan":
         leaves = jax.tree.leaves(jax.block_until_ready(fn()))
         assert leaves and all(bool(np.all(np.isnan(np.asarray(x)))) for x in leaves), leaves
