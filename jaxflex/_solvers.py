@@ -115,10 +115,10 @@ def _dominant_eigenvalue(L, iterations=60):
     det = g[0, 0] * g[1, 1] - g[0, 1] ** 2
     alpha = (g[1, 1] * rhs[0] - g[0, 1] * rhs[1]) / det
     beta = (g[0, 0] * rhs[1] - g[0, 1] * rhs[0]) / det
+    half = (0.5 * alpha).astype(jnp.complex128)
     root = jnp.sqrt((0.25 * alpha**2 + beta).astype(jnp.complex128))
-    lam = jnp.where(jnp.abs(0.5 * alpha + root) >= jnp.abs(0.5 * alpha - root),
-                    0.5 * alpha + root, 0.5 * alpha - root)
-    return jnp.where(jnp.isfinite(lam), lam, jnp.linalg.norm(u) + 0j)
+    lam = jnp.where(jnp.abs(half + root) >= jnp.abs(half - root), half + root, half - root)
+    return jnp.where(jnp.isfinite(lam), lam, jnp.linalg.norm(u).astype(jnp.complex128))
 
 
 def _jacobian(f, t, y):
