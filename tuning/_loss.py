@@ -412,11 +412,18 @@ class SimOptions:
             raise ValueError(f"checkpoints = {self.checkpoints!r}; expected None or an int >= 1")
 
 
+#: The solver of every simulation of the loss (see :func:`simulate_with_loss`).
+_SOLVER = diffrax.Tsit5()
+
+
 def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions):
     """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad)."""
     cost = running_cost(weights, robot)
+    # Tsit5 in both phases: the reverse pass through jaxflex.StiffSwitch's implicit
+    # stages (the composite default after the switch) is not finite on the paper robot,
+    # and the tuner's figures and gradient checks are those of the explicit solve.
     traj = jf.simulate(
-        robot, maneuver, controller, options.t_final, n_save=options.n_save,
+        robot, maneuver, controller, options.t_final, n_save=options.n_save, solver=_SOLVER,
         rtol=options.rtol, atol=options.atol, max_steps=options.max_steps,
         adjoint=make_adjoint(options.adjoint, options.checkpoints), running_cost=cost,
         throw=False,
@@ -529,12 +536,14 @@ def peak_inputs(robot: jf.Robot, maneuver: jf.Maneuver, controller, t_final: flo
     intervals around each input's peak, which brings the peak to ~1e-7 of its value:
     the untuned design, held to its own peaks, then pays a limit penalty below 1e-13.
 
-    Use it to set :class:`LossWeights` limits from a reference design.
+    Use it to set :class:`LossWeights` limits from a reference design. The run uses
+    the loss's own solver (:func:`simulate_with_loss`) unless ``solver=`` is given.
 
     Returns:
         ``(peaks, trajectory)``: peaks (m,) in N and N m, and the first pass's
         :class:`jaxflex.Trajectory`.
     """
+    simulate_kwargs.setdefault("solver", _SOLVER)
     tf = float(t_final)
     t_s = controller.switch_time() if hasattr(controller, "switch_time") else None
     extra = tf if t_s is None else min(float(t_s) + 1e-9, tf)
