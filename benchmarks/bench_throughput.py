@@ -112,8 +112,8 @@ class Timer:
 
 SOLVERS = {
     # name: (solver factory, simulate kwargs)
-    "default": (lambda d: None, dict(rtol=1e-6, atol=1e-9)),  # jaxflex's choice per phase
-    "default7": (lambda d: None, dict(rtol=1e-7, atol=1e-9)),  # ... at simulate's tolerances
+    "default": (lambda d: "per_phase", dict(rtol=1e-6, atol=1e-9)),  # jaxflex's choice per phase
+    "default7": (lambda d: "per_phase", dict(rtol=1e-7, atol=1e-9)),  # ... at simulate's tolerances
     "tsit5": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9)),
     "tsit5-7": (lambda d: d.Tsit5(), dict(rtol=1e-7, atol=1e-9)),
     "dopri5": (lambda d: d.Dopri5(), dict(rtol=1e-6, atol=1e-9)),

@@ -66,6 +66,10 @@ __all__ = ["EXPLORER_STABILIZERS", "Explorer", "Run", "Settings", "explore"]
 
 #: The stabilizers the explorer offers (the paper's switched designs).
 EXPLORER_STABILIZERS = ("composite", "decoupled", "velocity")
+#: The explorer's solver: by phase (``jaxflex.simulate``'s ``"per_phase"``: a stiff
+#: solver after the composite LQR's switch), since it runs forward only, one maneuver at
+#: a time, and a redraw should not wait for the explicit solver's stability-bound steps.
+SOLVER = "per_phase"
 
 _DEG = 180.0 / math.pi
 
@@ -421,7 +425,7 @@ class Explorer(widgets.VBox):
         """The keyword arguments of every :func:`jaxflex.simulate` call (with ``t_final``
         = the horizon)."""
         return dict(n_save=self._n_save, rtol=self._rtol, atol=self._atol,
-                    max_steps=self._max_steps, throw=False)
+                    max_steps=self._max_steps, throw=False, solver=SOLVER)
 
     def compute(self, settings: Settings) -> Run:
         """Simulate and analyze ``settings`` in this thread (no drawing); never raises

@@ -377,28 +377,37 @@ def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol
 
 def _check_solver(name, solver):
     if not isinstance(solver, diffrax.AbstractSolver):
-        raise ValueError(f"{name} = {solver!r}; expected a diffrax solver (e.g. diffrax.Tsit5())")
+        raise ValueError(f"{name} = {solver!r}; expected a diffrax solver (e.g. "
+                         "diffrax.Tsit5()) or, for the whole run, \"per_phase\"")
 
 
 def phase_solvers(controller, solver=None) -> tuple:
     """The solver of each phase of ``controller``'s run: a tuple, one per phase.
 
-    ``solver`` ``None`` (the default) chooses by phase: ``diffrax.Tsit5()``, explicit,
-    everywhere, except after the switch to the composite LQR (the paper's
-    ``"composite"`` stabilizer), whose fast damped modes bound an explicit step long
-    after they have decayed: there :class:`StiffSwitch` takes explicit steps while they
-    are stable and implicit ones beyond (jaxflex/_solvers.py). The decoupled and
-    velocity stabilizers keep the inverse controller on, and their lightly damped
-    modes set the step for accuracy, so they keep Tsit5 (benchmarks/README.md).
+    ``solver`` ``None`` (the default) is ``diffrax.Tsit5()``, explicit, in every phase.
+    ``"per_phase"`` chooses by phase: Tsit5 everywhere, except after the switch to
+    the composite LQR (the paper's ``"composite"`` stabilizer), whose fast damped modes
+    bound an explicit step long after they have decayed: there :class:`StiffSwitch`
+    takes explicit steps while they are stable and implicit ones beyond
+    (jaxflex/_solvers.py). It takes about half the right-hand-side work of Tsit5 on the
+    paper maneuver at the same accuracy (benchmarks/README.md), but it is not the
+    default: its reverse-mode gradients are not finite on the paper robot, and its
+    choice between an explicit and an implicit step can change with rounding that
+    differs by batch shape, so a Monte Carlo sample's steps would depend on its
+    chunk. The decoupled and velocity stabilizers keep the inverse controller on and
+    their lightly damped modes set the step for accuracy: they keep Tsit5.
 
     One diffrax solver is used for every phase; a pair ``(before, after)`` gives each
     phase of a switched law its own (a single-phase law uses ``before``).
 
     Raises:
-        ValueError: ``solver`` is neither ``None``, a diffrax solver nor a pair of them.
+        ValueError: ``solver`` is neither ``None``, ``"per_phase"``, a diffrax solver
+            nor a pair of them.
     """
     two_phase = controller.switch_time() is not None
     if solver is None:
+        return (diffrax.Tsit5(),)
+    if isinstance(solver, str) and solver == "per_phase":
         inner = controller.inner if isinstance(controller, Prepared) else controller
         if two_phase and getattr(inner, "stabilizer", None) == "composite":
             return diffrax.Tsit5(), StiffSwitch()
@@ -442,7 +451,8 @@ def simulate(
         t_final: end time, s.
         n_save: number of equally spaced save times in ``[0, t_final]``.
         ts: explicit save times (overrides ``n_save``), non-decreasing, in ``[0, t_final]``.
-        solver: ``None`` (default: chosen per phase, :func:`phase_solvers`), a diffrax
+        solver: ``None`` (default: ``diffrax.Tsit5()``), ``"per_phase"`` (an
+            explicit and a stiff solver by phase, :func:`phase_solvers`), a diffrax
             solver for every phase, or a pair ``(before, after)`` of them, one per
             phase of a switched law.
         rtol, atol: tolerances of the adaptive step-size controller.

@@ -42,13 +42,15 @@ REFUSED = [
 @pytest.mark.parametrize("argv, named", REFUSED, ids=[" ".join(a[0:1] + a[-2:]) for a, _ in
                                                       REFUSED])
 def test_a_bad_value_is_refused_at_once_naming_the_flag(argv, named, capsys):
-    t0 = time.perf_counter()
+    # CPU time of this process, not wall time: a loaded machine stretches the latter,
+    # while a refusal that compiled or simulated anything would spend seconds of CPU.
+    t0 = time.process_time()
     assert main(argv) == 2
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     err = capsys.readouterr().err
     assert err.count("\n") == 1, err
     assert err.startswith(f"jaxflex {argv[0]}: error: {named}: expected "), err
-    assert elapsed < 0.5, f"{elapsed:.2f} s: the refusal did more than parse"
+    assert elapsed < 0.5, f"{elapsed:.2f} s of CPU: the refusal did more than parse"
 
 
 def test_a_frame_too_large_for_memory_is_refused_before_simulating(capsys):

@@ -94,7 +94,7 @@ def expected(settings):
         velocity_gain=settings.velocity_gain,
     )
     return jf.simulate(robot, maneuver, controller, settings.horizon, n_save=N_SAVE,
-                       max_steps=MAX_STEPS, throw=False)
+                       max_steps=MAX_STEPS, throw=False, solver="per_phase")
 
 
 def change(explorer, name, value):

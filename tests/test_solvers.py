@@ -86,11 +86,12 @@ def test_phase_solvers_default_and_override():
     robot = jf.Robot.paper()
     composite = jf.paper_controller(robot, "composite")
     decoupled = jf.paper_controller(robot, "decoupled")
-    solvers = phase_solvers(composite)
+    assert [type(s) for s in phase_solvers(composite)] == [diffrax.Tsit5]  # the default
+    solvers = phase_solvers(composite, "per_phase")
     assert isinstance(solvers[0], diffrax.Tsit5) and isinstance(solvers[1], StiffSwitch)
-    assert [type(s) for s in phase_solvers(decoupled)] == [diffrax.Tsit5]
-    assert [type(s) for s in phase_solvers(jf.paper_controller(robot, "none"))] == [
-        diffrax.Tsit5]
+    assert [type(s) for s in phase_solvers(decoupled, "per_phase")] == [diffrax.Tsit5]
+    assert [type(s) for s in phase_solvers(jf.paper_controller(robot, "none"),
+                                           "per_phase")] == [diffrax.Tsit5]
     pair = (diffrax.Dopri5(), diffrax.Kvaerno5())
     assert phase_solvers(composite, pair) == pair
     assert phase_solvers(composite, diffrax.Dopri5()) == (diffrax.Dopri5(),)
@@ -100,3 +101,5 @@ def test_phase_solvers_default_and_override():
         phase_solvers(composite, (diffrax.Tsit5(),))
     with pytest.raises(ValueError, match="solver = 3"):
         phase_solvers(composite, 3)
+    with pytest.raises(ValueError, match="solver = 'stiff'"):
+        phase_solvers(composite, "stiff")

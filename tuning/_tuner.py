@@ -218,9 +218,17 @@ def default_optimizer(learning_rate: float, switch_scale: float = 0.1):
                        scale_by_group({"switch_logit": switch_scale}))
 
 
+#: optax's transformations mix their int32 step counts with float decay rates, which
+#: JAX's strict dtype promotion refuses: the updates are traced under standard
+#: promotion, whatever the host program set.
+def _optax_promotion():
+    return jax.numpy_dtype_promotion("standard")
+
+
 @eqx.filter_jit
 def _apply_update(optimizer, grads, opt_state, params):
-    updates, opt_state = optimizer.update(grads, opt_state, params)
+    with _optax_promotion():
+        updates, opt_state = optimizer.update(grads, opt_state, params)
     return eqx.apply_updates(params, updates), opt_state
 
 
@@ -240,9 +248,10 @@ def _line_search_step(optimizer, params, opt_state, batch, weights, options, fro
     def f(p):
         return batch_loss((_freeze(p, frozen), weights), batch, options)[0]
 
-    value, grads = optax.value_and_grad_from_state(f)(params, state=opt_state)
-    updates, opt_state = optimizer.update(grads, opt_state, params, value=value, grad=grads,
-                                          value_fn=f)
+    with _optax_promotion():
+        value, grads = optax.value_and_grad_from_state(f)(params, state=opt_state)
+        updates, opt_state = optimizer.update(grads, opt_state, params, value=value,
+                                              grad=grads, value_fn=f)
     return eqx.apply_updates(params, updates), opt_state, value, grads
 
 
@@ -531,7 +540,8 @@ class Tuner:
     def reset(self) -> None:
         """Back to the initial parameters, a fresh optimizer state and step 0."""
         self.params = self.init_params
-        self.opt_state = self.optimizer.init(eqx.filter(self.params, eqx.is_inexact_array))
+        with _optax_promotion():
+            self.opt_state = self.optimizer.init(eqx.filter(self.params, eqx.is_inexact_array))
         self.step_count = 0
         self.n_skipped = 0
         self.history: list[dict] = []
