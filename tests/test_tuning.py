@@ -164,6 +164,9 @@ def test_bad_problem_is_refused():
     robot, maneuver, _ = tiny_problem()
     with pytest.raises(ValueError, match="u_limit"):
         tn.Tuner(robot, maneuver, config(), weights=tn.LossWeights(u_limit=np.ones(3)))
+    with pytest.raises(ValueError, match="one row per sample of the batch"):
+        tn.Tuner(robot, maneuver, config(), weights=tn.LossWeights(
+            u_limit=np.ones((BATCH_COMPOSITE + 1, robot.m))))
     with pytest.raises(ValueError, match="t_switch"):
         tn.Tuner(robot, maneuver, config(t_switch=4.9))
     with pytest.raises(ValueError, match="empty batch"):

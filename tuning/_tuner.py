@@ -426,6 +426,11 @@ class Tuner:
             raise ValueError(f"weights = {weights!r}; expected a tuning.LossWeights or None")
         if weights is not None:
             weights.check(robot)
+            if np.ndim(weights.u_limit) == 2 and np.shape(weights.u_limit)[0] != config.batch_size:
+                raise ValueError(
+                    f"weights.u_limit has shape {np.shape(weights.u_limit)}; expected one row "
+                    f"per sample of the batch, ({config.batch_size}, {robot.m})"
+                )
         t_from = float(maneuver.tau) if t_from is None else t_from
         if not (np.isfinite(t_from) and 0 <= t_from < config.options.t_final):
             raise ValueError(
