@@ -48,8 +48,6 @@ from ._linalg import lu_solve, matvec
 from ._linearize import _decoupled_model, _linearize
 from ._maneuver import Maneuver, reference
 from ._plant import Plant
-from ._plant import closed_loop as closed_loop  # noqa: F401  (jaxflex/_simulate.py's import)
-from ._plant import solve_plant as solve_plant  # noqa: F401  (likewise)
 from ._robot import Robot
 
 #: The stabilizers of :class:`PaperController` (docs/model.md §6).

@@ -23,12 +23,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._checks import check_finite, is_concrete
-from ._controllers import AbstractController, OpenLoop, Prepared, closed_loop, solve_plant
+from ._checks import check_finite, check_instance, check_int, check_number, check_shape, is_concrete
+from ._controllers import AbstractController, OpenLoop, Prepared
 from ._custom_types import Array, Float, Int
 from ._linalg import gauss_factor
 from ._maneuver import Maneuver, reference
 from ._mechanics import _tip_deflections
+from ._plant import closed_loop, solve_plant
 from ._robot import Robot, validate_robot
 from ._solvers import StiffSwitch
 from ._xla import FORWARD_COMPILER_OPTIONS, at_top_level
@@ -326,15 +327,13 @@ _simulate_top = eqx.filter_jit(_simulate, compiler_options=FORWARD_COMPILER_OPTI
 def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol, dt0,
                     max_steps):
     """Validate everything before any integration; return (maneuver, controller, ts)."""
-    if not isinstance(robot, Robot):
-        raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
+    check_instance("robot", robot, Robot, "a jaxflex.Robot")
     validate_robot(robot)
     if isinstance(maneuver, tuple):
         if len(maneuver) != 2:
             raise ValueError("initial state must be a Maneuver or a tuple (z0, zd0)")
         z0, zd0 = (jnp.asarray(x, dtype=jnp.float64) for x in maneuver)
-        if z0.shape != (robot.n,):
-            raise ValueError(f"z0 has shape {z0.shape}, expected ({robot.n},)")
+        check_shape("z0", z0, (robot.n,))
         maneuver = Maneuver.hold(z0[: robot.p], q0=z0[robot.p :], zd0=zd0)
     if not isinstance(maneuver, Maneuver):
         raise ValueError(f"maneuver = {maneuver!r}; expected a jaxflex.Maneuver or (z0, zd0)")
@@ -346,14 +345,10 @@ def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol
             f"controller = {controller!r}; expected a jaxflex controller or a function "
             "u = f(t, z, zd)"
         )
-    if not (isinstance(t_final, (int, float, np.floating, np.integer)) and t_final > 0):
-        raise ValueError(f"t_final = {t_final!r}; expected a positive number of seconds")
-    t_final = float(t_final)
+    t_final = check_number("t_final", t_final, 0.0, low_open=True, note="s")
     controller.check(robot, maneuver, t_final)
     if ts is None:
-        if not isinstance(n_save, (int, np.integer)) or n_save < 2:
-            raise ValueError(f"n_save = {n_save!r}; expected an integer >= 2")
-        ts = jnp.linspace(0.0, t_final, int(n_save))
+        ts = jnp.linspace(0.0, t_final, check_int("n_save", n_save, 2))
     else:
         ts = jnp.asarray(ts, dtype=jnp.float64)
         check_finite("ts", ts)
@@ -366,12 +361,10 @@ def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol
                 f"got min {tn.min()}, max {tn.max()}"
             )
     for name, value in (("rtol", rtol), ("atol", atol)):
-        if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"{name} = {value!r}; expected a positive tolerance")
-    if dt0 is not None and not (np.isfinite(dt0) and 0 < dt0 <= t_final):
-        raise ValueError(f"dt = {dt0!r}; expected 0 < dt <= t_final = {t_final} s")
-    if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps = {max_steps!r}; expected a positive integer")
+        check_number(name, value, 0.0, low_open=True, note="a tolerance")
+    if dt0 is not None:
+        check_number("dt", dt0, 0.0, t_final, low_open=True, note="s: at most t_final")
+    check_int("max_steps", max_steps, 1)
     return maneuver, controller, ts, t_final
 
 
