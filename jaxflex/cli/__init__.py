@@ -10,4 +10,5 @@ from ._main import UsageError as UsageError
 from ._main import finite_float as finite_float
 from ._main import int_in_range as int_in_range
 from ._main import main as main
+from ._main import out_dir as out_dir
 from ._main import seed as seed
