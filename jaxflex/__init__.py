@@ -12,6 +12,7 @@ import.
 import importlib as _importlib
 import importlib.metadata
 
+from ._batch import gains_then_vmap as gains_then_vmap
 from ._config import configure as configure  # first: it turns on x64
 from ._controllers import STABILIZERS as STABILIZERS
 from ._controllers import AbstractController as AbstractController
@@ -74,7 +75,7 @@ from ._solvers import StiffSwitch as StiffSwitch
 _LAZY = {
     "animate": ("jaxflex.plot._animate", "animate"),
     "reproduce": ("jaxflex.plot._reproduce", "reproduce"),
-    "explore": ("jaxflex._explore", "explore"),
+    "explore": ("jaxflex.plot._explore", "explore"),
     "plot": ("jaxflex.plot", None),
 }
 

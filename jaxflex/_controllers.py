@@ -142,10 +142,9 @@ class Prepared(AbstractController):
     """``inner`` with its :meth:`~AbstractController.prepare` result computed beforehand.
 
     ``Prepared(c, c.prepare(robot, maneuver))`` simulates exactly like ``c``. It lets a
-    batch solve its per-sample LQR gains one sample at a time (``jax.lax.map``) and
-    vmap only the simulation (why: the module docstring of ``jaxflex/_linalg.py``). ``monte_carlo``,
-    ``simulate_batch`` and the tuner's batches do this; the gains are differentiable
-    leaves like any other.
+    batch solve its per-sample LQR gains one sample at a time and vmap only the
+    simulation (:func:`jaxflex.gains_then_vmap`, which every batch of jaxflex uses);
+    the gains are differentiable leaves like any other.
     """
 
     inner: AbstractController

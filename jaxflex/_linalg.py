@@ -6,20 +6,11 @@ the decoupling matrix ``D`` (p x p, 5 for the paper robot) in the inverse contro
 
 Why not ``jax.scipy.linalg.cho_solve`` / ``jnp.linalg.solve``:
 
-* Under ``vmap`` on the CPU, jaxlib (0.10) runs a batched LAPACK call through its
-  ``ParallelBatchMap``, which farms the batch out to XLA's intra-op thread pool and
-  blocks until it is done. When several CPU devices run at once (``monte_carlo``
-  over ``--xla_force_host_platform_device_count=2`` on a 2-core machine), every pool
-  thread is a device's executor blocked in that wait, and the process deadlocks (seen
-  in ``jax::LuDecomposition`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``).
-  The same happens on ONE device when a program holds two independent batched
-  LAPACK calls that the runtime starts at once (two vmapped ``trsm`` of a
-  1024-sample LQR, each waiting for the pool the other holds). So the simulation has
-  no LAPACK call at all, and the LQR gains of a batch are solved one sample at a
-  time (``lax.map``) before the vmapped simulation (``simulate_batch``,
-  ``monte_carlo``).
-  Elementwise code has no such call: under ``vmap`` the batch is just the vectorized
-  axis of each operation, on any backend.
+* Under ``vmap`` on the CPU, a batched LAPACK call can deadlock jaxlib's thread pool
+  (``jaxflex/_batch.py`` says when and why). So the simulation has no LAPACK call at
+  all: under ``vmap`` an elementwise solve is just the vectorized axis of each
+  operation, on any backend. (The LQR gains, which do call LAPACK, are solved one
+  sample at a time before a batch's simulations: ``jaxflex.gains_then_vmap``.)
 * The sizes are static and tiny, so the elimination unrolls at trace time into a few
   hundred fused elementwise operations (benchmarks/README.md measures the cost
   against LAPACK).
@@ -169,9 +160,9 @@ def gauss_solve(A, b):
     """Solve ``A x = b`` (A (n, n), b (n,)) by Gauss elimination with partial pivoting.
 
     The elimination runs on the augmented matrix ``[A | b]``: under ``vmap`` on the
-    CPU this is twice as fast as :func:`gauss_factor` then :func:`gauss_substitute`
-    (the closed loop's inverse phase at B = 256: 9.3 against 19.6 µs per state, same
-    process), which replay the recorded steps on a second right-hand side.
+    CPU this takes one pass where :func:`gauss_factor` then :func:`gauss_substitute`
+    take two (the second replays the recorded steps on the right-hand side), and it
+    runs in about half their time.
 
     Returns:
         ``(x, det)``: the solution (n,) and ``det A`` (from the pivots and the row

@@ -18,18 +18,16 @@ The ``n`` samples are cut into chunks of ``chunk`` samples (rounded up to a mult
 of the device count; the last chunk is padded by repeating its last index, and the
 padding is dropped afterwards), so two compiled programs serve every chunk:
 
-1. the draw, ``jax.lax.map`` of (sample, controller gains) on the default device:
-   the samples and their LQR gains (Riccati solves, one sample at a time, a small
-   part of the work);
+1. the draw of the samples and their controller gains (the LQR's Riccati solves),
+   one sample at a time on the default device, a small part of the work;
 2. the simulation, ``jax.vmap`` of (simulate, metrics), spread over a 1-D
    :class:`jax.sharding.Mesh` of the devices with ``jax.shard_map``: every device
    runs its own slice of the batch, with its own adaptive ``while_loop`` (no
    cross-device reduction at each solver step).
 
-They are apart, and the draw is sequential, for the reason the module docstring of
-``jaxflex/_linalg.py`` gives (the Riccati solver's LAPACK calls must not be batched);
-the simulation has no LAPACK call (its small solves are elementwise). Only the metrics, statuses,
-the sampled inputs and the tip deflections come back to the host.
+They are apart, and the draw is sequential, for the reason ``jaxflex/_batch.py``
+gives. Only the metrics, statuses, the sampled inputs and the tip deflections come
+back to the host.
 
 Stragglers
 ----------
@@ -66,7 +64,7 @@ options:
 Two things made the compiled arithmetic of a sample depend on its batch. XLA:CPU
 hands the vmapped right-hand side's small reductions to YNNPACK from a batch of about
 32 on, which sums in another order; the chunk program is compiled with that fusion
-off (``_CHUNK_COMPILER_OPTIONS``), so the chunk size no longer matters. And a
+off (``_CHUNK_COMPILER_OPTIONS``), so the chunk size does not matter. And a
 program spread over several devices is partitioned (SPMD) before it is optimized:
 XLA fuses its operations differently from the one-device program, and LLVM's fused
 multiply-add contraction, always on in XLA:CPU, then rounds some products (those of
@@ -126,6 +124,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._batch import one_at_a_time
 from ._checks import (
     check_in_range,
     check_instance,
@@ -580,9 +579,8 @@ def _make_prepare_fn(static):
     """The jitted per-chunk draw: indices (B,) -> samples and their controller gains.
 
     It runs on ONE device, apart from the simulation, and one sample at a time
-    (``lax.map``, not ``vmap``): the gains come from the LQR's LAPACK solves, which
-    must not be batched (``jaxflex/_linalg.py``). The simulation program that follows
-    has no LAPACK call and is the one spread over the devices.
+    (``jaxflex/_batch.py``). The simulation program that follows is the one spread
+    over the devices.
     """
 
     def one(index, seed, params):
@@ -606,7 +604,7 @@ def _make_prepare_fn(static):
         return drawn, code.astype(jnp.int32), safe, gains
 
     def draw(indices, seed, params):
-        return jax.lax.map(lambda i: one(i, seed, params), indices)
+        return one_at_a_time(lambda i: one(i, seed, params), indices)
 
     return jax.jit(draw, compiler_options=FORWARD_COMPILER_OPTIONS)
 

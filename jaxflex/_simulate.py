@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._batch import one_at_a_time
 from ._checks import check_finite, check_instance, check_int, check_number, check_shape, is_concrete
 from ._controllers import AbstractController, OpenLoop, Prepared
 from ._custom_types import Array, Float, Int
@@ -33,16 +34,6 @@ from ._plant import closed_loop, solve_plant
 from ._robot import Robot, validate_robot
 from ._solvers import StiffSwitch
 from ._xla import FORWARD_COMPILER_OPTIONS, at_top_level
-
-__all__ = [
-    "SimulationError",
-    "Status",
-    "Trajectory",
-    "phase_solvers",
-    "simulate",
-    "simulate_batch",
-    "status_message",
-]
 
 
 class Status(enum.IntEnum):
@@ -171,6 +162,10 @@ def _diverged(t, state, args, **kwargs):
 
 #: Default step limit per phase of :func:`simulate`.
 DEFAULT_MAX_STEPS = 100_000
+#: Defaults of :func:`simulate` and :func:`simulate_batch` (one place, so they agree).
+DEFAULT_N_SAVE = 201
+DEFAULT_RTOL = 1e-7
+DEFAULT_ATOL = 1e-9
 
 
 #: Initial step of the adaptive controller, s. Given explicitly so diffrax does not
@@ -422,11 +417,11 @@ def simulate(
     controller: AbstractController | Callable,
     t_final: float,
     *,
-    n_save: int = 201,
+    n_save: int = DEFAULT_N_SAVE,
     ts=None,
     solver: diffrax.AbstractSolver | tuple | None = None,
-    rtol: float = 1e-7,
-    atol: float = 1e-9,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
     dt: float | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     adjoint: diffrax.AbstractAdjoint | None = None,
@@ -486,10 +481,10 @@ def simulate_batch(
     *,
     robot_axis: int | None = None,
     controller_axis: int | None = None,
-    n_save: int = 201,
+    n_save: int = DEFAULT_N_SAVE,
     ts=None,
-    rtol: float = 1e-7,
-    atol: float = 1e-9,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
     solver: diffrax.AbstractSolver | tuple | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     dt: float | None = None,
@@ -547,42 +542,38 @@ def simulate_batch(
                          devices)
 
 
-def solve_gains_then_vmap(one, robot, maneuvers, controller, robot_axis=None,
-                          controller_axis=None):
-    """``vmap`` of ``one(robot, maneuver, prepared_controller)`` over a batch, with the
-    controller's gains solved first, one sample at a time (``lax.map``).
+def _split(robot, maneuvers, controller, robot_axis, controller_axis):
+    """``(batched, shared)``: the batched ones of (robot, maneuvers, controller) in the
+    first, the shared ones in the second, ``None`` in the other's place."""
+    trio, axes = (robot, maneuvers, controller), (robot_axis, 0, controller_axis)
+    return (tuple(x if a == 0 else None for x, a in zip(trio, axes)),
+            tuple(None if a == 0 else x for x, a in zip(trio, axes)))
 
-    The gains (the LQR: LAPACK solves) are solved sequentially because vmapped
-    (batched) LAPACK calls can deadlock jaxlib on a small CPU (jaxflex/_linalg.py); the
-    vmapped ``one`` gets a :class:`Prepared` controller, so it makes no LAPACK call.
-    ``robot`` and ``controller`` are shared (axis ``None``) or batched (axis 0);
-    ``maneuvers`` is always batched.
-    """
-    prepared = _solve_gains(robot, maneuvers, controller, robot_axis, controller_axis)
-    return _vmap_prepared(one, robot, maneuvers, controller, prepared, robot_axis,
-                          controller_axis)
+
+def _join(batched, shared):
+    return tuple(s if b is None else b for b, s in zip(batched, shared))
 
 
 def _solve_gains(robot, maneuvers, controller, robot_axis, controller_axis):
-    def index(tree, axis, i):
-        if axis is None:
-            return tree
-        return jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, tree)
+    """The controller's gains per sample, one sample at a time (``jaxflex/_batch.py``)."""
+    batched, shared = _split(robot, maneuvers, controller, robot_axis, controller_axis)
 
-    def gains(i):
-        c = index(controller, controller_axis, i)
-        return c.prepare(index(robot, robot_axis, i), index(maneuvers, 0, i))
+    def gains(sample):
+        r, m, c = _join(sample, shared)
+        return c.prepare(r, m)
 
-    return jax.lax.map(gains, jnp.arange(jax.tree.leaves(maneuvers)[0].shape[0]))
+    return one_at_a_time(gains, batched)
 
 
 def _vmap_prepared(one, robot, maneuvers, controller, prepared, robot_axis, controller_axis):
-    def sample(r, m, c, g):
+    """``vmap`` of ``one(robot, maneuver, Prepared(controller, gains))`` over the batch."""
+    batched, shared = _split(robot, maneuvers, controller, robot_axis, controller_axis)
+
+    def sample(b, g):
+        r, m, c = _join(b, shared)
         return one(r, m, Prepared(c, g))
 
-    return eqx.filter_vmap(sample, in_axes=(robot_axis, 0, controller_axis, 0))(
-        robot, maneuvers, controller, prepared
-    )
+    return eqx.filter_vmap(sample)(batched, prepared)
 
 
 def _simulator(options):
@@ -596,8 +587,9 @@ def _simulator(options):
 
 
 def _batch(robot, maneuvers, controller, options, robot_axis, controller_axis):
-    return solve_gains_then_vmap(_simulator(options), robot, maneuvers, controller,
-                                 robot_axis, controller_axis)
+    prepared = _solve_gains(robot, maneuvers, controller, robot_axis, controller_axis)
+    return _vmap_prepared(_simulator(options), robot, maneuvers, controller, prepared,
+                          robot_axis, controller_axis)
 
 
 _batch_jit = eqx.filter_jit(_batch)

@@ -222,3 +222,17 @@ def test_import_sets_the_xla_settings_unless_told_otherwise():
     assert after_import(XLA_FLAGS="--xla_cpu_enable_concurrency_optimized_scheduler=true") == (
         ["--xla_cpu_enable_concurrency_optimized_scheduler=true"], classic)
     assert after_import(JAXFLEX_XLA_FLAGS="0") == (["<unset>"], "None")
+
+
+def test_simulate_batch_defaults_are_simulates():
+    """simulate_batch takes every keyword of simulate (but ``throw``) with the same
+    default, so a changed default cannot diverge between them."""
+    import inspect
+
+    one = inspect.signature(jf.simulate).parameters
+    batch = inspect.signature(jf.simulate_batch).parameters
+    keywords = [k for k, p in one.items() if p.kind is p.KEYWORD_ONLY and k != "throw"]
+    assert keywords, "simulate has no keyword-only arguments"
+    for k in keywords:
+        assert k in batch, k
+        assert batch[k].default is one[k].default or batch[k].default == one[k].default, k

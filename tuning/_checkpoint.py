@@ -22,11 +22,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint", "checkpoint_exists"]
-
 NPZ_NAME = "checkpoint.npz"
-#: The metadata file of format 1 (two files, renamed one after the other); it is no
-#: longer written, and a save removes a leftover one.
+#: The metadata file of checkpoint format 1 (two files, renamed one after the other):
+#: never written, and removed by a save that finds one left over.
 JSON_NAME = "checkpoint.json"
 FORMAT_VERSION = 2
 _META = "meta"  # the NPZ entry holding the JSON metadata (uint8 bytes)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import time
 from pathlib import Path
 
@@ -138,7 +137,7 @@ def _holdout_weights(weights):
 
 
 def _check_args(args) -> Path:
-    from jaxflex.cli import UsageError
+    from jaxflex.cli import UsageError, out_dir
 
     lo, hi = 0.05 * args.t_final, 0.95 * args.t_final
     if not lo < args.t_switch < hi:
@@ -157,13 +156,7 @@ def _check_args(args) -> Path:
         )
     if not args.limit_margin < 1:
         raise UsageError(f"--limit-margin {args.limit_margin}: expected 0 <= M < 1")
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UsageError(f"--out {args.out}: cannot create the folder ({err.strerror})") from None
-    if not os.access(out, os.W_OK):
-        raise UsageError(f"--out {args.out}: the folder is not writable")
+    out = out_dir("--out", args.out)
     if args.resume:
         from tuning import checkpoint_exists
 

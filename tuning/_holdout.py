@@ -8,8 +8,8 @@ samples. Per sample it records the loss (the tuner's objective), the status, the
 settling time, the peak tip deflection and the peak inputs; per design the median and
 the 95th percentile of each.
 
-Each chunk of samples is one compiled program (the LQR gains one sample at a time
-with ``jax.lax.map``, then the vmapped simulations, as in the tuner's batches); every
+Each chunk of samples is one compiled program (:func:`jaxflex.gains_then_vmap`, as
+the tuner's batches); every
 design and every chunk reuses it, since the gains and samples are traced arguments.
 """
 
@@ -75,7 +75,7 @@ def _chunk(params: TunableParams, weights: LossWeights, samples: jf.Sample,
                 "peak_tip": jnp.max(metrics.peak_tip_deflection),
                 "peak_u": metrics.peak_input}
 
-    return jax.vmap(one)(samples, jax.lax.map(gains, samples))
+    return jf.gains_then_vmap(gains, one, samples)
 
 
 @dataclasses.dataclass(frozen=True)

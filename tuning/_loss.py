@@ -53,28 +53,6 @@ from jaxtyping import Array, Float
 
 import jaxflex as jf
 
-__all__ = [
-    "ACTIVE_FLOOR",
-    "ADJOINTS",
-    "DEFAULT_LIMIT_WEIGHT",
-    "FEASIBILITY_TOLERANCE",
-    "LIMIT_TOLERANCE",
-    "LossWeights",
-    "RunningCost",
-    "SimOptions",
-    "TERMS",
-    "closed_loop_loss",
-    "loss_terms",
-    "active_terms",
-    "limit_excess",
-    "make_adjoint",
-    "normalized_weights",
-    "peak_inputs",
-    "running_cost",
-    "simulate_with_loss",
-    "terms_from_weight_gradient",
-]
-
 #: Names of the loss terms, in the order of history.csv.
 TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
 #: The fields of :class:`LossWeights` besides the weights of :data:`TERMS`.

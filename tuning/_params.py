@@ -27,15 +27,6 @@ from jaxtyping import Array, Float
 
 import jaxflex as jf
 
-__all__ = [
-    "GROUPS",
-    "TUNABLE_STABILIZERS",
-    "TunableParams",
-    "load_tuned",
-    "save_tuned",
-    "tuned_dict",
-]
-
 #: Stabilizers whose gains can be tuned (all switched ones).
 TUNABLE_STABILIZERS = ("composite", "decoupled", "velocity")
 

@@ -20,8 +20,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RandomSearchResult", "random_search"]
-
 
 @dataclasses.dataclass(frozen=True)
 class RandomSearchResult:

@@ -158,13 +158,10 @@ def batch_loss(params_and_weights, batch: jf.Sample, options: SimOptions):
         losses, terms = jax.tree.map(lambda x: x[None],
                                      one(jax.tree.map(lambda x: x[0], batch), None, w))
     else:
-        # The LQR gains one sample at a time, then the vmapped simulations (a vmapped
-        # LQR makes batched LAPACK calls: jaxflex/_linalg.py). Per-sample limits
-        # (a (B, m) u_limit) travel with their samples.
+        # Per-sample limits (a (B, m) u_limit) travel with their samples.
         w_axes = eqx.tree_at(lambda w: w.u_limit, jax.tree.map(lambda _: None, weights),
                              0 if per_sample else None, is_leaf=lambda x: x is None)
-        losses, terms = jax.vmap(one, in_axes=(0, 0, w_axes))(
-            batch, jax.lax.map(gains, batch), weights)
+        losses, terms = jf.gains_then_vmap(gains, one, batch, weights, in_axes=(w_axes,))
     aux = {"losses": losses, "peak_u": terms["peak_u"], "status": terms["status"]}
     return jnp.mean(losses), aux
 
@@ -271,8 +268,7 @@ class TuneConfig:
         t_bounds: the interval ``(t_lo, t_hi)`` of the switching time, s; default
             ``(0.05, 0.95) * t_final``.
         batch_size: samples per step (1 = the nominal maneuver only). A batch > 1
-            solves its LQR gains one sample at a time (``jax.lax.map``) and
-            ``jax.vmap``-s the simulations.
+            runs as :func:`jaxflex.gains_then_vmap` does.
         scatter: the perturbation model of samples 1..B-1, the one
             :func:`jaxflex.monte_carlo` uses (default ``jaxflex.Scatter()``).
         resample: draw a new batch at every step (a stochastic gradient over the

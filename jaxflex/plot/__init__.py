@@ -2,8 +2,10 @@
 
 Each function takes results (a :class:`jaxflex.Trajectory`, a Monte Carlo result, a
 tuning history, ...) and returns a ``matplotlib.figure.Figure`` (or an animation),
-so figures can be composed, restyled and saved by the caller. The library itself
-never imports this module.
+so figures can be composed, restyled and saved by the caller. The notebook explorer
+(:func:`jaxflex.explore`, ``_explore.py``: widgets around these drawings) lives here
+too, loaded only when it is called, since it needs ipywidgets. The library itself
+never imports this package.
 """
 
 from ._animate import animate as animate

@@ -54,15 +54,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._controllers import PaperController, paper_controller
-from ._linearize import decoupled_model, linearize
-from ._maneuver import Maneuver
-from ._mechanics import input_matrix
-from ._metrics import SETTLE_TIP, Metrics, trajectory_metrics
-from ._robot import Robot
-from ._simulate import Status, Trajectory, simulate, status_message
-
-__all__ = ["EXPLORER_STABILIZERS", "Explorer", "Run", "Settings", "explore"]
+from .._controllers import PaperController, paper_controller
+from .._linearize import decoupled_model, linearize
+from .._maneuver import Maneuver
+from .._mechanics import input_matrix
+from .._metrics import SETTLE_TIP, Metrics, trajectory_metrics
+from .._robot import Robot
+from .._simulate import Status, Trajectory, simulate, status_message
 
 #: The stabilizers the explorer offers (the paper's switched designs).
 EXPLORER_STABILIZERS = ("composite", "decoupled", "velocity")
@@ -862,7 +860,7 @@ class Explorer(widgets.VBox):
     def _set_snapshots(self, run: Run) -> None:
         """Put ``run``'s snapshots of the deformed robot (:meth:`_snapshot_rows`) in the
         snapshot artists."""
-        from .plot._geometry import nice_factor, robot_geometry
+        from ._geometry import nice_factor, robot_geometry
 
         shots, found = self._shots, self._snapshot_rows(run)
         if found is None:
@@ -965,7 +963,7 @@ class Explorer(widgets.VBox):
             return False
         import matplotlib.pyplot as plt
 
-        from .plot._animate import animate
+        from ._animate import animate
 
         try:
             anim = animate(run.trajectory, run.robot, max_frames=self._frames, dpi=60,
