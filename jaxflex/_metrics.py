@@ -43,6 +43,9 @@ class Metrics(eqx.Module):
             every tip deflection below :data:`SETTLE_TIP` until ``t_final``, s;
             ``inf`` if the run never settles (including "still outside at
             ``t_final``").
+        tip_settling_time: first save time after which every tip deflection stays
+            below :data:`SETTLE_TIP` until ``t_final``, s (``inf`` if never): the
+            vibration alone, whatever the rigid outputs do.
         peak_tip_deflection: ``max_t |w_i(l_i)|`` per link, (N,), m.
         residual_energy: vibration energy left at ``t_final``, J: the elastic energy
             ``V = 1/2 q^T K1 q`` (the ``V`` of :func:`jaxflex.energy`) plus the modal
@@ -57,6 +60,7 @@ class Metrics(eqx.Module):
     max_tracking_error: Float[Array, "*B p"]
     final_error: Float[Array, "*B p"]
     settling_time: Float[Array, "*B"]
+    tip_settling_time: Float[Array, "*B"]
     peak_tip_deflection: Float[Array, "*B N"]
     residual_energy: Float[Array, "*B"]
     peak_input: Float[Array, "*B m"]
@@ -70,14 +74,26 @@ def _settle_band(robot: Robot) -> Array:
     )
 
 
+def _first_settled(inside, ts) -> Float[Array, ""]:
+    """The first save time from which ``inside`` (T,) holds to the end (``inf`` if none)."""
+    # stays[k]: inside at every save time from k to the end (reverse running AND).
+    stays = jnp.flip(jax.lax.cummin(jnp.flip(inside.astype(jnp.int32)))) > 0
+    return jnp.where(stays[-1], ts[jnp.argmax(stays)], jnp.inf)
+
+
+def _tips_inside(traj: Trajectory) -> Array:
+    return jnp.all(jnp.abs(traj.tip_deflection) <= SETTLE_TIP, axis=-1)
+
+
 def settling_time(robot: Robot, y_target, traj: Trajectory) -> Float[Array, ""]:
     """Settling time of one trajectory on its save grid, s (``inf`` if never settled)."""
     inside = jnp.all(jnp.abs(traj.y - y_target) <= _settle_band(robot), axis=-1)
-    inside = inside & jnp.all(jnp.abs(traj.tip_deflection) <= SETTLE_TIP, axis=-1)
-    # stays[k]: inside at every save time from k to the end (reverse running AND).
-    stays = jnp.flip(jax.lax.cummin(jnp.flip(inside.astype(jnp.int32)))) > 0
-    first = jnp.argmax(stays)
-    return jnp.where(stays[-1], traj.ts[first], jnp.inf)
+    return _first_settled(inside & _tips_inside(traj), traj.ts)
+
+
+def tip_settling_time(traj: Trajectory) -> Float[Array, ""]:
+    """Tip settling time of one trajectory on its save grid, s (``inf`` if never)."""
+    return _first_settled(_tips_inside(traj), traj.ts)
 
 
 def residual_energy(robot: Robot, z, zd) -> Float[Array, ""]:
@@ -128,6 +144,7 @@ def trajectory_metrics(robot: Robot, maneuver: Maneuver, traj: Trajectory) -> Me
         max_tracking_error=jnp.max(err, axis=0),
         final_error=traj.y[-1] - maneuver.y_target,
         settling_time=settling_time(robot, maneuver.y_target, traj),
+        tip_settling_time=tip_settling_time(traj),
         peak_tip_deflection=jnp.max(jnp.abs(traj.tip_deflection), axis=0),
         residual_energy=residual_energy(robot, traj.z[-1], traj.zd[-1]),
         peak_input=jnp.max(jnp.abs(traj.u), axis=0),

@@ -45,7 +45,8 @@ def test_tune_writes_its_outputs_and_lowers_the_loss(tuned):
     assert max(data["peak_u_after_over_limit"]) <= 1 + tn.LIMIT_TOLERANCE
     holdout = json.loads((out / "holdout.json").read_text())
     assert holdout["n"] == 2 and set(holdout["designs"]) == {"untuned", "tuned"}
-    assert set(holdout["designs"]["tuned"]) >= {"loss", "settling_time", "peak_tip", "peak_u"}
+    assert set(holdout["designs"]["tuned"]) >= {"loss", "settling_time", "tip_settling_time",
+                                               "peak_tip", "peak_u"}
 
 
 @pytest.mark.slow

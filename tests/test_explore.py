@@ -291,8 +291,8 @@ def test_export_runs_in_jaxflex_montecarlo(tmp_path, monkeypatch):
     options of tests/test_cli_tune.py's run, whose compiled program it shares through
     the persistent cache). The explorer is built without its first run: the export
     needs the settings only."""
-    from jaxflex.plot._explore import Explorer
     from jaxflex.cli import main
+    from jaxflex.plot._explore import Explorer
 
     monkeypatch.setattr(Explorer, "_request", lambda self: None)
     ex = jf.explore(horizons=(6.0,), sync=True)

@@ -58,6 +58,26 @@ def test_metrics_of_a_synthetic_trajectory():
         assert np.all(np.isnan(leaf))
 
 
+def test_tip_settling_time_counts_the_tips_alone():
+    """The tip settling time follows the tip deflections only; the settling time waits
+    for the tips and the outputs both."""
+    robot = jf.Robot.paper()
+    metrics = eqx.filter_jit(trajectory_metrics)
+    traj, man = _synthetic_trajectory(robot)  # outputs inside from 0.6 s, tips always
+    assert float(metrics(robot, man, traj).tip_settling_time) == 0.0
+    ringing = jnp.where(traj.ts[:, None] < 0.3, 5 * SETTLE_TIP, 0.0) * jnp.ones(robot.n_links)
+    met = metrics(robot, man, eqx.tree_at(lambda t: t.tip_deflection, traj, ringing))
+    assert float(met.tip_settling_time) == pytest.approx(0.3)
+    assert float(met.settling_time) == pytest.approx(0.6)
+    late = jnp.where(traj.ts[:, None] < 0.8, -2 * SETTLE_TIP, 0.0) * jnp.ones(robot.n_links)
+    met = metrics(robot, man, eqx.tree_at(lambda t: t.tip_deflection, traj, late))
+    assert float(met.tip_settling_time) == pytest.approx(0.8)
+    assert float(met.settling_time) == pytest.approx(0.8)
+    never = traj.tip_deflection.at[-1, 0].set(2 * SETTLE_TIP)
+    met = metrics(robot, man, eqx.tree_at(lambda t: t.tip_deflection, traj, never))
+    assert np.isinf(float(met.tip_settling_time)) and np.isinf(float(met.settling_time))
+
+
 def test_trajectory_metrics_rejects_bad_input():
     robot = jf.Robot.paper()
     traj, maneuver = _synthetic_trajectory(robot)

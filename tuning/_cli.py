@@ -180,25 +180,28 @@ def write_holdout_csv(path, per_sample, input_names) -> None:
     """``holdout.csv``: one row per held-out sample and design."""
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["design", "index", "status", "loss", "settling_time", "peak_tip",
+        writer.writerow(["design", "index", "status", "loss", "settling_time",
+                         "tip_settling_time", "peak_tip",
                          *[f"peak_{u}" for u in input_names]])
         for name, rows in per_sample.items():
             for i in range(len(rows["status"])):
                 writer.writerow([name, i, int(rows["status"][i]), float(rows["loss"][i]),
-                                 float(rows["settling_time"][i]), float(rows["peak_tip"][i]),
+                                 float(rows["settling_time"][i]),
+                                 float(rows["tip_settling_time"][i]), float(rows["peak_tip"][i]),
                                  *[float(x) for x in rows["peak_u"][i]]])
 
 
 def _holdout_verdict(summary: dict) -> dict:
     """Whether the tuned design beats the untuned one on the held-out set (issue targets:
-    lower median and 95th percentile of the loss and of the settling time, no higher
-    95th percentile of any peak input)."""
+    lower median and 95th percentile of the loss and of the tip settling time, no higher
+    95th percentile of any peak input; the settling time of every output is judged
+    too)."""
     d = summary["designs"]
     if not d.get("tuned") or not d.get("untuned"):
         return {}
     a, b = d["untuned"], d["tuned"]
     out = {}
-    for k in ("loss", "settling_time"):
+    for k in ("loss", "tip_settling_time", "settling_time"):
         for p in ("p50", "p95"):
             out[f"{k}_{p}_lower"] = bool(b[k][p] < a[k][p])
     out["peak_u_p95_not_higher"] = bool(all(

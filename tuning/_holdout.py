@@ -5,7 +5,8 @@ better on new maneuvers. :func:`holdout` draws ``n`` samples from the same
 perturbation model and keys as :func:`jaxflex.monte_carlo` (sample ``i`` of seed
 ``seed``), with a seed the tuner did not use, and simulates every design on the SAME
 samples. Per sample it records the loss (the tuner's objective), the status, the
-settling time, the peak tip deflection and the peak inputs; per design the median and
+settling time (outputs and tips, and the tips alone), the peak tip deflection and the
+peak inputs; per design the median and
 the 95th percentile of each.
 
 Each chunk of samples is one compiled program (:func:`jaxflex.gains_then_vmap`, as
@@ -72,6 +73,7 @@ def _chunk(params: TunableParams, weights: LossWeights, samples: jf.Sample,
         metrics = jf.trajectory_metrics(sample.robot, sample.maneuver, traj)
         return {"loss": loss, "status": traj.status,
                 "settling_time": metrics.settling_time,
+                "tip_settling_time": metrics.tip_settling_time,
                 "peak_tip": jnp.max(metrics.peak_tip_deflection),
                 "peak_u": metrics.peak_input}
 
@@ -85,7 +87,8 @@ class HoldoutResult:
     Attributes:
         per_sample: ``{design: {quantity: (n,) or (n, m) array}}`` with ``loss``,
             ``status``, ``settling_time`` (s, ``inf`` if never settled),
-            ``peak_tip`` (m, largest over the links) and ``peak_u`` (N, N m, per input).
+            ``tip_settling_time`` (the tips alone, s), ``peak_tip`` (m, largest over
+            the links) and ``peak_u`` (N, N m, per input).
         summary: JSON-ready ``{design: {quantity: {"p50", "p95", ...}}}`` plus the
             sample count, seed and failures.
     """

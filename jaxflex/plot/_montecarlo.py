@@ -20,6 +20,7 @@ _UNITS = {
     "max_tracking_error": "m | rad",
     "final_error": "m | rad",
     "settling_time": "s",
+    "tip_settling_time": "s",
     "peak_tip_deflection": "m",
     "residual_energy": "J",
     "peak_input": "N | N m",
@@ -29,7 +30,8 @@ _UNITS = {
 
 def _default_metrics(names: Sequence[str]) -> list[str]:
     keep = [n for n in names if n.startswith("peak_tip_deflection")]
-    keep += [n for n in ("settling_time", "residual_energy", "control_energy") if n in names]
+    keep += [n for n in ("settling_time", "tip_settling_time", "residual_energy",
+                         "control_energy") if n in names]
     keep += [n for n in names if n.startswith("max_tracking_error")][:2]
     return keep
 
@@ -91,7 +93,7 @@ def plot_metric_histograms(result: MonteCarloResult, metrics: Sequence[str] | No
         ax.set_ylabel("samples", fontsize=8)
         extra = []
         if np.isinf(v).any():
-            extra.append(f"{int(np.isinf(v).sum())} never settled" if base == "settling_time"
+            extra.append(f"{int(np.isinf(v).sum())} never settled" if base.endswith("settling_time")
                          else f"{int(np.isinf(v).sum())} inf")
         if (~ok).any():
             extra.append(f"{int((~ok).sum())} failed")

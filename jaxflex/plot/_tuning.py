@@ -119,26 +119,30 @@ def plot_holdout_histograms(per_sample: Mapping[str, Mapping[str, np.ndarray]], 
 
     Args:
         per_sample: ``tuning.HoldoutResult.per_sample``: per design, ``loss``,
-            ``status``, ``settling_time``, ``peak_tip`` and ``peak_u`` (n, m). The
+            ``status``, ``settling_time``, ``tip_settling_time``, ``peak_tip`` and
+            ``peak_u`` (n, m). The
             panel of peak inputs shows each sample's largest peak relative to the first
             design's median peak of that input.
         title: figure title.
 
     Returns:
-        The Figure (four axes: loss, settling time, peak tip deflection, relative peak
-        input). Only the samples that every design simulated are drawn.
+        The Figure (six axes: loss, settling time, tip settling time, peak tip
+        deflection, relative peak input, and the fraction settled over time). Only
+        the samples that every design simulated are drawn.
     """
     names = list(per_sample)
     ok = np.ones(np.shape(per_sample[names[0]]["status"]), dtype=bool)
     for rows in per_sample.values():
         ok &= np.asarray(rows["status"]) == 0
-    fig = _figure(figsize=(10, 6.5), layout="constrained")
-    axes = fig.subplots(2, 2).ravel()
+    fig = _figure(figsize=(14, 6.5), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
     ref_u = np.median(np.asarray(per_sample[names[0]]["peak_u"])[ok], axis=0)
     ref_u = np.where(ref_u > 0, ref_u, 1.0)
     panels = [
         ("loss", "loss (tuner's objective)", True, lambda r: np.asarray(r["loss"])),
         ("settling_time", "settling time [s]", False, lambda r: np.asarray(r["settling_time"])),
+        ("tip_settling_time", "tip settling time [s]", False,
+         lambda r: np.asarray(r.get("tip_settling_time", np.full(len(r["status"]), np.nan)))),
         ("peak_tip", "peak tip deflection [mm]", True,
          lambda r: 1e3 * np.asarray(r["peak_tip"])),
         ("peak_u", f"largest peak |u_k| / {names[0]} median", True,
@@ -164,5 +168,25 @@ def plot_holdout_histograms(per_sample: Mapping[str, Mapping[str, np.ndarray]], 
         ax.set_xlabel(label)
         ax.set_ylabel("maneuvers")
         ax.legend(fontsize=8)
+    _plot_settled_fraction(axes[len(panels)], per_sample, ok)
     fig.suptitle(title or f"held-out maneuvers ({int(ok.sum())} compared)")
     return fig
+
+
+def _plot_settled_fraction(ax, per_sample, ok) -> None:
+    """The fraction of the compared maneuvers settled by each time, per design: the tips
+    alone (solid) and every output with the tips (dashed)."""
+    for k, (name, rows) in enumerate(per_sample.items()):
+        for key, style in (("tip_settling_time", "-"), ("settling_time", "--")):
+            if key not in rows or not ok.any():
+                continue
+            t = np.sort(np.asarray(rows[key])[ok])
+            frac = np.arange(1, t.size + 1) / t.size
+            finite = np.isfinite(t)
+            ax.step(t[finite], frac[finite], style, where="post", color=f"C{k}",
+                    label=f"{name}, {'tips' if key.startswith('tip') else 'all outputs'}")
+    ax.axhline(0.95, color="0.5", lw=0.8, ls=":")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("fraction settled")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=7)
