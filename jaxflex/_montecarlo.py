@@ -107,7 +107,11 @@ device its slice, each device simulates it, and the results are
 gathered to every host with ``multihost_utils.process_allgather``. Because the
 samples depend on ``(seed, index)`` only, the samples are the same on 1 CPU, 8 GPUs
 or 4 hosts, and the results agree as "Determinism" says (bitwise only for the same
-device count; GPUs were not measured).
+device count; GPUs were not measured). On CPUs the processes exchange results over
+JAX's CPU collectives (gloo, its default). ``tests/test_distributed.py`` runs two
+processes of one CPU device each against one process with two devices and finds
+every result bitwise equal; ``jaxflex montecarlo --coordinator HOST:PORT
+--num-processes N --process-id I`` is the same path from the command line.
 """
 
 from __future__ import annotations
