@@ -25,10 +25,19 @@ so a step whose iteration has not converged is rejected by the step controller.
 
 ``L`` (first at the start of the solve) and the dominant eigenvalue (by power
 iteration on it) are held out of differentiation, as diffrax holds its implicit
-solvers' Jacobians. Under
-``vmap`` a step is implicit for the whole batch as soon as one sample's is (one
-branch runs, not both). The linear algebra is elementwise (``jaxflex._linalg``): no
-LAPACK call, so the solver is safe under ``vmap`` on a CPU with several devices.
+solvers' Jacobians, and so are the convergence measures (they set only the error
+estimate, which diffrax's step controller does not differentiate, and the choice of a
+fresh Jacobian).
+
+Under ``vmap`` each sample chooses its own kind of step and its own Jacobian refresh:
+the explicit and the implicit branch each run (``lax.cond``) when at least one
+sample of the batch needs it, and every result is selected per sample, so that a
+sample's steps are the same whatever the other samples of its batch. The samples
+that discard the implicit branch's values run it with a step whose stage matrix is
+regular, so that those values and their (zero) cotangents stay finite: a sample that
+has already reached the end (a zero step, while others go on) adds no NaN to the
+reverse pass. The linear algebra is elementwise (``jaxflex._linalg``): no LAPACK
+call, so the solver is safe under ``vmap`` on a CPU with several devices.
 
 Dense output is the cubic Hermite interpolant of the step's end values and slopes;
 the slope at the end of a step is the next step's first stage.
@@ -198,15 +207,35 @@ class StiffSwitch(diffrax.AbstractAdaptiveSolver):
         f = _flat_field(terms, args, unravel)
         L, h_explicit, f0 = solver_state
         # After a jump of the right-hand side (diffrax's jump_ts) the stored slope is
-        # the left limit: evaluate it again (once for the whole batch under vmap).
-        f0 = jax.lax.cond(eqxi.unvmap_any(made_jump), lambda: f(t0, y), lambda: f0)
+        # the left limit: evaluate it again where the sample jumped.
+        jump = jnp.asarray(made_jump)
+        f0 = jax.lax.cond(eqxi.unvmap_any(jump), lambda: jnp.where(jump, f(t0, y), f0),
+                          lambda: f0)
         h = t1 - t0
-        stiff = eqxi.unvmap_any(jnp.abs(h) > h_explicit)
-        y1, err, f1, L = jax.lax.cond(
-            stiff,
-            lambda: self._implicit_step(f, t0, h, y, f0, L),
-            lambda: self._explicit_step(f, t0, h, y, f0) + (L,),
+        # Each sample takes its own kind of step. Under vmap a branch runs when at least
+        # one sample needs it and its results are selected per sample, so a sample's
+        # step does not depend on the other samples of its batch.
+        implicit = jnp.abs(h) > h_explicit
+
+        def skipped():  # finite stand-ins that no sample selects
+            return y, jnp.zeros_like(y), f0
+
+        y_e, err_e, f1_e = jax.lax.cond(
+            eqxi.unvmap_all(implicit), skipped,
+            lambda: self._explicit_step(f, t0, h, y, f0),
         )
+        # The samples that take an explicit step run the implicit branch with a step
+        # whose stage matrix is regular (``|h λ| <= safety * radius`` or a short step
+        # in place of a zero one): their discarded values, and their zero cotangents,
+        # stay finite.
+        h_implicit = jnp.where(implicit | (h != 0), h, jnp.minimum(h_explicit, 1.0))
+        y_i, err_i, f1_i, L = jax.lax.cond(
+            eqxi.unvmap_any(implicit),
+            lambda: self._implicit_step(f, t0, h_implicit, y, f0, L, implicit),
+            lambda: skipped() + (L,),
+        )
+        y1, err, f1 = (jnp.where(implicit, a, b) for a, b in
+                       ((y_i, y_e), (err_i, err_e), (f1_i, f1_e)))
         dense = dict(y0=y0, y1=unravel(y1), k0=unravel(h * f0), k1=unravel(h * f1))
         return unravel(y1), unravel(err), dense, (L, h_explicit, f1), diffrax.RESULTS.successful
 
@@ -229,18 +258,20 @@ class StiffSwitch(diffrax.AbstractAdaptiveSolver):
         y1 = y + h * (jnp.asarray(b) @ K[:s])
         return y1, h * (jnp.asarray(e) @ K[:s]), K[-1]
 
-    def _implicit_step(self, f, t0, h, y, f0, L):
+    def _implicit_step(self, f, t0, h, y, f0, L, active):
         """An ESDIRK step with the Jacobian ``L`` of an earlier step; where its chord
-        iteration contracts too slowly (``> contraction`` per iteration), the step is
-        taken again with the Jacobian at its start, which the next steps reuse."""
+        iteration contracts too slowly (``> contraction`` per iteration) in a sample
+        that takes it (``active``), that sample's step is taken again with the Jacobian
+        at its start, which its next steps reuse."""
         out = self._stages(f, t0, h, y, f0, L)
-        slow = eqxi.unvmap_any(out[3] > self.contraction)
+        slow = active & (out[3] > self.contraction)
 
         def again():
-            fresh = _jacobian(f, t0, y)
-            return self._stages(f, t0, h, y, f0, fresh)[:3] + (fresh,)
+            fresh = jnp.where(slow, _jacobian(f, t0, y), L)
+            redo = self._stages(f, t0, h, y, f0, fresh)
+            return tuple(jnp.where(slow, a, b) for a, b in zip(redo[:3], out[:3])) + (fresh,)
 
-        return jax.lax.cond(slow, again, lambda: out[:3] + (L,))
+        return jax.lax.cond(eqxi.unvmap_any(slow), again, lambda: out[:3] + (L,))
 
     def _stages(self, f, t0, h, y, f0, L):
         c, a, b, e = _stage_matrix(_IMPLICIT[self.implicit].tableau)
@@ -268,11 +299,17 @@ class StiffSwitch(diffrax.AbstractAdaptiveSolver):
             delta = -gauss_substitute(U, steps, Y - r - (h * gamma) * F)
             Y_new = jnp.where(end[p], Y, Y + delta)
             K = jnp.where(last[p], K.at[i].set((Y_new - r) / (h * gamma)), K)
-            size = jnp.max(jnp.abs(delta))
-            theta = jnp.where(first[p], 1.0, jnp.minimum(size / first_size, 0.99))
+            # The convergence measures only feed the error estimate and the choice of
+            # a fresh Jacobian, which are not differentiated: they are computed from
+            # the correction's value alone, and theta stays below 1 (also in the
+            # first pass, where it is unused), so that no derivative of theirs is
+            # infinite.
+            step = jax.lax.stop_gradient(jnp.abs(delta))
+            size = jnp.max(step)
+            theta = jnp.where(first[p], 0.0, jnp.minimum(size / first_size, 0.99))
             # The distance left to the stage's solution, ~ theta / (1 - theta) times the
             # last correction (a contraction by theta per iteration).
-            correction = jnp.where(last[p], correction + theta / (1.0 - theta) * jnp.abs(delta),
+            correction = jnp.where(last[p], correction + theta / (1.0 - theta) * step,
                                    correction)
             rate = jnp.where(last[p] & ~first[p], jnp.maximum(rate, theta), rate)
             first_size = jnp.where(first[p], jnp.maximum(size, 1e-300), first_size)

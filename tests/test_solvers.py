@@ -7,6 +7,7 @@ per phase, tip deflections against a Dopri8 reference) are benchmarks/README.md'
 """
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,3 +104,75 @@ def test_phase_solvers_default_and_override():
         phase_solvers(composite, 3)
     with pytest.raises(ValueError, match="solver = 'stiff'"):
         phase_solvers(composite, "stiff")
+
+
+def _solve_to_end(t0, t1, damping):
+    y0 = (jnp.array([1.0, 0.0]), jnp.array([1.0, 0.0]))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_field), StiffSwitch(), t0, t1, 1e-4, y0, args=damping,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=10_000,
+    )
+    return jnp.sum(sol.ys[1][-1] ** 2) + jnp.sum(sol.ys[0][-1]), sol.stats["num_steps"]
+
+
+@pytest.mark.slow
+def test_stiff_switch_gradient_of_a_batch_whose_samples_end_apart_is_finite():
+    """Under vmap the sample that reaches its end first keeps stepping with zero steps
+    while the other takes implicit ones; the gradient with respect to the start time
+    (as the switching time moves the stabilizer phase's start) and to each sample's
+    parameter is finite and matches central differences."""
+    t1 = jnp.array([1.0, 3.0])
+
+    @jax.jit
+    def total(t0, dampings):
+        values, steps = jax.vmap(_solve_to_end, in_axes=(None, 0, 0))(t0, t1, dampings)
+        return jnp.sum(values), steps
+
+    t0, dampings = 0.0, jnp.array([0.3, 0.7])
+    (_, steps), grads = jax.jit(jax.value_and_grad(total, argnums=(0, 1), has_aux=True))(
+        t0, dampings)
+    assert steps[0] < steps[1]
+    assert np.isfinite(float(grads[0])) and np.all(np.isfinite(grads[1]))
+    eps = 1e-5
+    fd_t0 = (total(t0 + eps, dampings)[0] - total(t0 - eps, dampings)[0]) / (2 * eps)
+    np.testing.assert_allclose(grads[0], fd_t0, rtol=1e-4)
+    for i in range(2):
+        step = jnp.zeros(2).at[i].set(eps)
+        fd = (total(t0, dampings + step)[0] - total(t0, dampings - step)[0]) / (2 * eps)
+        np.testing.assert_allclose(grads[1][i], fd, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_per_phase_steps_of_a_sample_do_not_depend_on_its_batch():
+    """The same maneuvers simulated (composite, solver="per_phase") in two batches of
+    different composition, with the compiler options of monte_carlo's chunk program:
+    bitwise the same trajectories and step counts."""
+    from jaxflex._montecarlo import _CHUNK_COMPILER_OPTIONS
+
+    robot = jf.Robot.paper()
+    nominal = jf.Maneuver.paper()
+    controller = jf.paper_controller(robot, "composite", t_switch=0.25)
+    prepared = jf.Prepared(controller, controller.prepare(robot, nominal))
+    rng = np.random.default_rng(3)
+    y0 = np.asarray(nominal.y0) + rng.uniform(-1, 1, (12, nominal.y0.shape[0])) * [
+        0.5, 0.5, 0.1, 0.1, 0.1]
+
+    @jax.jit
+    def simulate_all(y0s):
+        def one(y0):
+            maneuver = eqx.tree_at(lambda m: m.y0, nominal, y0)
+            traj = jf.simulate(robot, maneuver, prepared, 0.5, n_save=11, solver="per_phase",
+                               rtol=1e-6, atol=1e-9, max_steps=1000, throw=False)
+            return traj.z, traj.phase_steps, traj.status
+
+        return jax.vmap(one)(y0s)
+
+    program = simulate_all.lower(jnp.asarray(y0[:8])).compile(
+        compiler_options=_CHUNK_COMPILER_OPTIONS)
+    first = program(jnp.asarray(y0[:8]))
+    # Samples 3, 2, 1, 0 (reversed) beside four others.
+    second = program(jnp.asarray(np.concatenate([y0[3::-1], y0[8:]])))
+    assert np.all(np.asarray(first[2]) == 0) and np.all(np.asarray(second[2]) == 0)
+    for a, b in zip(first, second):
+        assert np.array_equal(np.asarray(a)[:4], np.asarray(b)[3::-1])
