@@ -279,6 +279,25 @@ def test_default_objective_scores_the_untuned_design_as_its_term_count():
         assert backed_off[name] == out[name]
 
 
+def test_limit_margin_backs_off_the_penalty_in_the_scored_window_only():
+    """Before t_from the penalty holds the limits themselves, from t_from on
+    (1 - margin) times them; the check always holds the limits themselves."""
+    robot = jf.Robot.paper(n_links=1, n_modes=1)
+    L = jnp.arange(1.0, robot.m + 1)
+    w = tn.LossWeights(u_limit=L, limit_margin=0.05, t_from=5.0, limit=1.0, limit_probe=1.0,
+                       tracking=0.0, elastic=0.0, effort=0.0, terminal=0.0)
+    cost = tn.running_cost(w, robot)
+    z = zd = jnp.zeros(robot.n)
+    y_ref = jnp.zeros(robot.p)
+    inside = 0.97 * L  # inside the limits, above the backed-off ones
+    assert float(cost(4.9, z, zd, inside, y_ref)) == 0.0
+    late = cost.rates(5.0, z, zd, inside, y_ref)
+    assert float(late[3]) > 0.0 and float(late[4]) == 0.0
+    over = 1.01 * L
+    early = cost.rates(4.9, z, zd, over, y_ref)
+    assert float(early[3]) == pytest.approx(float(early[4]), rel=1e-12) and early[4] > 0
+
+
 def test_normalized_weights_leave_out_exact_terms():
     w = tn.normalized_weights({"tracking": 1e-28, "elastic": 2.0, "effort": 4.0,
                                "terminal": 0.5}, u_limit=1.0, t_from=5.0)

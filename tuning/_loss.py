@@ -96,10 +96,15 @@ class LossWeights(eqx.Module):
             (0, 1] of the softplus penalty, in units of the relative excess.
         t_from: the tracking, elastic and effort integrals start at this time, s
             (default 0). The limit penalty always covers the whole horizon.
-        limit_margin: relative back-off of the penalty, in [0, 1): the penalty holds
+        limit_margin: relative back-off of the penalty, in [0, 1): from ``t_from`` on
+            (the scored window, where the tuned gains act) the penalty holds
             ``|u_k|`` to ``(1 - limit_margin) L_k``, so that a design which sits on
             the penalty's boundary keeps a margin to the limits themselves (which the
-            feasibility check, :data:`FEASIBILITY_TOLERANCE`, measures). Default 0.
+            feasibility check, :data:`FEASIBILITY_TOLERANCE`, measures). Before
+            ``t_from`` it holds the limits themselves: there the peaks are the
+            inverse controller's tracking of the reference, which the untuned
+            design sets the limits by and no gain but ``lambda_e`` moves, so a margin
+            there would charge what the tuning cannot remove. Default 0.
         limit_probe: weight of the check integral ``∫ Σ_k max(|u_k| / L_k - 1 - δ, 0)²
             dt`` over the limits themselves (no margin). It is 0 in every objective: the
             check adds nothing to the loss, and its value is the loss's derivative with
@@ -301,23 +306,24 @@ class RunningCost(eqx.Module):
     k1: Float[Array, " nq"]
     p: int = eqx.field(static=True)
 
-    def rates(self, z, zd, u, y_ref) -> Float[Array, " 5"]:
-        """The unweighted integrands at one instant: tracking, elastic, effort, limit
-        (with the margin) and the check (without it)."""
+    def rates(self, t, z, zd, u, y_ref) -> Float[Array, " 5"]:
+        """The unweighted integrands at time ``t``: tracking, elastic, effort, limit
+        (with the margin from ``t_from`` on) and the check (without it)."""
         q = z[self.p :]
         e = z[: self.p] - y_ref
         w = self.weights
+        margin = jnp.where(t >= w.t_from, w.limit_margin, 0.0)
         return jnp.stack([
             jnp.sum(e**2),
             0.5 * jnp.sum(self.k1 * q**2),
             jnp.sum(u**2),
-            _limit_penalty(u, w.u_limit * (1.0 - w.limit_margin), w.limit_softness),
+            _limit_penalty(u, w.u_limit * (1.0 - margin), w.limit_softness),
             _limit_penalty(u, w.u_limit, 0.0),
         ])
 
     def __call__(self, t, z, zd, u, y_ref):
         w = self.weights
-        r = self.rates(z, zd, u, y_ref)
+        r = self.rates(t, z, zd, u, y_ref)
         scored = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2]
         return jnp.where(t >= w.t_from, scored, 0.0) + w.limit * r[3] + w.limit_probe * r[4]
 
