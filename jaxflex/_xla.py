@@ -17,6 +17,10 @@ user's own ``XLA_FLAGS`` names the flag:
   the classic generator compiled no faster and made a gradient step 20-60% slower
   (1.21-1.24 s against 0.75-1.01 s). Verified on jaxlib 0.10 only, so set only there:
   XLA rejects an option it does not know.
+
+It also holds what :func:`jaxflex.configure`'s ``cpu_devices`` reads: the cores this
+process may use (:func:`usable_cores`) and the device count the user's own
+``XLA_FLAGS`` sets (:func:`user_device_count`).
 """
 
 from __future__ import annotations
@@ -55,6 +59,35 @@ def set_cpu_flags() -> None:
     added = [f"--{name}={value}" for name, value in _applicable(CPU_FLAGS)]
     if added:
         os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *added]).strip()
+
+
+#: The XLA flag that sets how many devices XLA:CPU exposes.
+DEVICE_COUNT_FLAG = "xla_force_host_platform_device_count"
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the OS reports one
+    (a container or ``taskset`` can allow fewer than the machine has), else
+    ``os.cpu_count()``."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no sched_getaffinity (macOS, Windows)
+        return os.cpu_count() or 1
+
+
+def user_device_count() -> int | None:
+    """The device count the user's ``XLA_FLAGS`` sets with :data:`DEVICE_COUNT_FLAG`
+    (the last one named wins, as in XLA), or None where it names none (0 where the
+    value is not an integer: XLA then refuses it itself)."""
+    count = None
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        name, _, value = flag.lstrip("-").partition("=")
+        if name == DEVICE_COUNT_FLAG:
+            try:
+                count = int(value)
+            except ValueError:
+                count = 0
+    return count
 
 
 #: The compiler options of the forward simulation programs (``None``: XLA's defaults);

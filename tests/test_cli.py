@@ -121,3 +121,78 @@ def test_cli_stabilizers_are_the_library_s():
     from jaxflex.cli import STABILIZERS
 
     assert STABILIZERS == jf.STABILIZERS
+
+
+SEVERAL_PROCESSES_REFUSED = [
+    (["montecarlo", "--n", "4", "--coordinator", "localhost"], "--coordinator localhost"),
+    (["montecarlo", "--n", "4", "--coordinator", "host:0"], "--coordinator host:0"),
+    (["montecarlo", "--n", "4", "--coordinator", ":1234"], "--coordinator :1234"),
+    (["montecarlo", "--n", "4", "--num-processes", "0"], "--num-processes 0"),
+    (["montecarlo", "--n", "4", "--process-id", "-1"], "--process-id -1"),
+    (["montecarlo", "--n", "4", "--cpu-devices", "0"], "--cpu-devices 0"),
+    (["montecarlo", "--n", "4", "--cpu-devices", "most"], "--cpu-devices most"),
+]
+
+
+@pytest.mark.parametrize("argv, named", SEVERAL_PROCESSES_REFUSED,
+                         ids=[" ".join(a[-2:]) for a, _ in SEVERAL_PROCESSES_REFUSED])
+def test_montecarlo_refuses_bad_process_and_device_options(argv, named, capsys):
+    test_a_bad_value_is_refused_at_once_naming_the_flag(argv, named, capsys)
+
+
+def test_the_process_and_device_types():
+    from jaxflex.cli import cpu_devices, host_port
+
+    assert host_port("127.0.0.1:8476") == "127.0.0.1:8476"
+    assert host_port("[::1]:65535") == "[::1]:65535"
+    for bad in ("host", "host:", "host:65536", "host:x", "a b:1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected HOST:PORT"):
+            host_port(bad)
+    assert cpu_devices("all") == "all" and cpu_devices("3") == 3
+    for bad in ("0", "-2", "2.0", "ALL", ""):
+        with pytest.raises(argparse.ArgumentTypeError,
+                           match=r"expected 'all' or an integer in \[1, 4096\]"):
+            cpu_devices(bad)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--coordinator", "127.0.0.1:1234"],
+     "--num-processes, --process-id missing: expected --coordinator, --num-processes and "
+     "--process-id together"),
+    (["--num-processes", "2", "--process-id", "0"],
+     "--coordinator missing: expected --coordinator, --num-processes and --process-id "
+     "together"),
+    (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"],
+     "--process-id = 2; expected an integer in [0, 1] (--num-processes = 2)"),
+])
+def test_montecarlo_refuses_an_incomplete_process_group(extra, message, tmp_path, capsys):
+    t0 = time.process_time()
+    assert main(["montecarlo", "--n", "4", "--out", str(tmp_path / "mc"), *extra]) == 2
+    assert time.process_time() - t0 < 0.5
+    assert capsys.readouterr().err == f"jaxflex montecarlo: error: {message}\n"
+    assert not (tmp_path / "mc").exists()
+
+
+def test_montecarlo_joins_the_coordinator_and_only_process_0_writes(tmp_path, monkeypatch,
+                                                                     capsys):
+    """A process other than 0 joins ``jax.distributed`` before any computation, runs
+    the same Monte Carlo, and neither creates nor writes ``--out``."""
+    import jax
+
+    from jaxflex import _montecarlo
+
+    calls = []
+    monkeypatch.setattr(jax.distributed, "initialize",
+                        lambda **kwargs: calls.append(("initialize", kwargs)))
+    monkeypatch.setattr(_montecarlo, "monte_carlo",
+                        lambda robot, controller, n, **kwargs: calls.append(("run", n,
+                                                                            kwargs)))
+    out = tmp_path / "mc"
+    argv = ["montecarlo", "--n", "6", "--out", str(out), "--coordinator", "10.0.0.1:8476",
+            "--num-processes", "3", "--process-id", "2"]
+    assert main(argv) == 0
+    assert calls[0] == ("initialize", dict(coordinator_address="10.0.0.1:8476",
+                                           num_processes=3, process_id=2))
+    assert calls[1][:2] == ("run", 6) and calls[1][2]["progress"] is False
+    assert not out.exists()
+    assert capsys.readouterr().out == "process 2 of 3: done; process 0 writes the results\n"

@@ -112,8 +112,11 @@ def test_two_processes_agree_bitwise_with_two_devices(tmp_path):
     assert sorted(a.files) == sorted(b.files)
     assert int(a["n_rerun"]) > 0  # the re-run alone ran on both sides
     assert a["status"].shape == (7,)
+    # A chunk of 4 over two devices: process 0 holds one shard of 2 samples, the one
+    # process both shards.
+    assert a["sharding"][:, 1].tolist() == [2] and b["sharding"].tolist() == [[0, 2], [1, 2]]
     for key in a.files:
-        if key == "sharding":  # this process's shards: one of two devices, or both
+        if key == "sharding":
             continue
         assert np.array_equal(a[key], b[key], equal_nan=True), key
     # every sample was simulated (no fallback hides a difference)

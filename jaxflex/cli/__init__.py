@@ -7,7 +7,9 @@ every subcommand (``tune``'s included).
 
 from ._main import STABILIZERS as STABILIZERS
 from ._main import UsageError as UsageError
+from ._main import cpu_devices as cpu_devices
 from ._main import finite_float as finite_float
+from ._main import host_port as host_port
 from ._main import int_in_range as int_in_range
 from ._main import main as main
 from ._main import out_dir as out_dir

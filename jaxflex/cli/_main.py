@@ -94,6 +94,42 @@ def finite_float(low: float = -math.inf, high: float = math.inf, *, low_open: bo
     return parse
 
 
+def host_port(text: str) -> str:
+    """An argparse ``type``: a ``HOST:PORT`` address (a port in ``[1, 65535]``), such as
+    the coordinator of ``jax.distributed``. The host is not looked up here."""
+    host, sep, port = text.rpartition(":")
+    if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535) or any(
+            c.isspace() for c in text):
+        raise argparse.ArgumentTypeError(f"{text}: expected HOST:PORT with a port in "
+                                         "[1, 65535]")
+    return text
+
+
+host_port.__name__ = "HOST:PORT"
+
+
+#: Most XLA:CPU devices a command asks for (``--cpu-devices``).
+MAX_CPU_DEVICES = 4096
+
+
+def cpu_devices(text: str) -> int | str:
+    """An argparse ``type``: ``all`` (one XLA:CPU device per usable core) or an integer
+    in ``[1, MAX_CPU_DEVICES]``, for :func:`jaxflex.configure`'s ``cpu_devices``."""
+    if text == "all":
+        return text
+    try:
+        value = int(text, 10)
+    except ValueError:
+        value = None
+    if value is None or not 1 <= value <= MAX_CPU_DEVICES:
+        raise argparse.ArgumentTypeError(
+            f"{text}: expected 'all' or {expected_int(1, MAX_CPU_DEVICES)}")
+    return value
+
+
+cpu_devices.__name__ = "'all' or an integer"
+
+
 def check_t_switch(args) -> None:
     """``UsageError`` unless a switched ``--stabilizer`` switches inside ``[0, --t-final]``."""
     if args.stabilizer not in ("none", "composite_only") and not (
@@ -146,7 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         return stop.code if isinstance(stop.code, int) else 2
     import jaxflex
 
-    jaxflex.configure()
+    # A command with --cpu-devices passes it on; the others get configure's default.
+    jaxflex.configure(**({"cpu_devices": args.cpu_devices}
+                         if getattr(args, "cpu_devices", None) is not None else {}))
     try:
         return int(args.run(args) or 0)
     except (UsageError, ValueError) as err:

@@ -11,7 +11,17 @@ from __future__ import annotations
 import json
 import sys
 
-from ._main import STABILIZERS, check_t_switch, finite_float, int_in_range, out_dir, seed
+from ._main import (
+    STABILIZERS,
+    UsageError,
+    check_t_switch,
+    cpu_devices,
+    finite_float,
+    host_port,
+    int_in_range,
+    out_dir,
+    seed,
+)
 
 # Bounds of the options (jaxflex.monte_carlo checks n and n_save against the same
 # limits, and n * n_save against the memory available, before compiling).
@@ -20,6 +30,7 @@ MAX_N_SAVE = 1_000_000  # jaxflex._montecarlo.MAX_N_SAVE
 MAX_CHUNK = 65_536  # samples per compiled batch
 MAX_T = 1e6  # s, simulated time
 MAX_STEPS = 100_000_000  # solver steps per phase
+MAX_PROCESSES = 65_536  # processes of one jax.distributed run
 
 
 def add_parser(subparsers):
@@ -69,19 +80,69 @@ def add_parser(subparsers):
                         help="output folder, created if missing (default: ./montecarlo)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--cpu-devices", type=cpu_devices, default=None,
+                        help="XLA:CPU devices of this process: 'all' (one per usable core) "
+                             "or a count; the user's XLA_FLAGS "
+                             "--xla_force_host_platform_device_count wins (default: "
+                             "jaxflex.configure's, one per usable core)")
+    hosts = parser.add_argument_group(
+        "several processes (jax.distributed)",
+        "Run the SAME command on every host (or terminal), each with its own --process-id; "
+        "the samples are spread over the devices of all processes, and only process 0 "
+        "writes --out and prints the summary. The three options go together.")
+    hosts.add_argument("--coordinator", type=host_port, default=None, metavar="HOST:PORT",
+                       help="address of process 0, which listens on PORT")
+    hosts.add_argument("--num-processes", type=int_in_range(1, MAX_PROCESSES), default=None,
+                       help="number of processes")
+    hosts.add_argument("--process-id", type=int_in_range(0, MAX_PROCESSES - 1), default=None,
+                       help="this process's index, 0 .. --num-processes - 1")
     parser.set_defaults(run=run)
     return parser
+
+
+def _check_processes(args) -> None:
+    """``UsageError`` unless the three options of several processes come together and
+    ``--process-id < --num-processes``."""
+    given = {"--coordinator": args.coordinator, "--num-processes": args.num_processes,
+             "--process-id": args.process_id}
+    missing = [flag for flag, value in given.items() if value is None]
+    if len(missing) not in (0, 3):
+        raise UsageError(f"{', '.join(missing)} missing: expected --coordinator, "
+                         "--num-processes and --process-id together")
+    if not missing and args.process_id >= args.num_processes:
+        raise UsageError(f"--process-id = {args.process_id}; expected an integer in "
+                         f"[0, {args.num_processes - 1}] (--num-processes = "
+                         f"{args.num_processes})")
 
 
 def _check(args):
     # Every value is range-checked by its argparse type (jaxflex/cli/_main.py); what is left
     # here relates options to each other or to the machine.
     check_t_switch(args)
-    return out_dir("--out", args.out)
+    _check_processes(args)
+    # Only process 0 writes: the others neither create nor need the folder.
+    return out_dir("--out", args.out) if not args.process_id else None
+
+
+def _join(args) -> None:
+    """Join the ``jax.distributed`` run of ``--coordinator``: before any JAX computation,
+    so that this process's backend starts as one of ``--num-processes``."""
+    import jax
+
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    except RuntimeError as err:  # unreachable coordinator, a started backend, ...
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise UsageError(f"--coordinator {args.coordinator}: jax.distributed.initialize "
+                         f"failed: {first}") from None
 
 
 def run(args) -> int:
     out = _check(args)
+    if args.coordinator is not None:
+        _join(args)
     import jaxflex as jf
 
     from .._montecarlo import monte_carlo, save_npz
@@ -96,9 +157,14 @@ def run(args) -> int:
         controller = jf.paper_controller(robot, args.stabilizer, t_switch=args.t_switch)
     result = monte_carlo(
         robot, controller, args.n, seed=args.seed, t_final=args.t_final, chunk=args.chunk,
-        progress=not args.no_progress, n_save=args.n_save, rtol=args.rtol, atol=args.atol,
-        max_steps=args.max_steps, batch_max_steps=args.batch_max_steps,
+        progress=not args.no_progress and not args.process_id, n_save=args.n_save,
+        rtol=args.rtol, atol=args.atol, max_steps=args.max_steps,
+        batch_max_steps=args.batch_max_steps,
     )
+    if out is None:  # a process other than 0: every process holds the same results
+        print(f"process {args.process_id} of {args.num_processes}: done; process 0 writes "
+              "the results")
+        return 0
     save_npz(result, out / "results.npz")
     summary = dict(result.summary)
     summary["options"] = {
@@ -107,6 +173,7 @@ def run(args) -> int:
         "seed": args.seed, "chunk": args.chunk, "t_final": args.t_final,
         "n_save": args.n_save, "rtol": args.rtol, "atol": args.atol,
         "max_steps": args.max_steps, "batch_max_steps": summary["timing"]["batch_max_steps"],
+        "num_processes": args.num_processes or 1, "coordinator": args.coordinator,
         "robot": robot.label, "command": "jaxflex " + " ".join(sys.argv[1:]),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
