@@ -495,7 +495,7 @@ def simulate_batch(
     """Simulate a batch of maneuvers with ``jax.vmap``; never raises for one sample.
 
     Called at top level, the batch is spread over ``devices`` (default: every device
-    JAX sees; on a CPU jaxflex makes one device per core, jaxflex/_xla.py): each device
+    JAX sees; on a CPU :func:`jaxflex.configure` makes one device per core): each device
     simulates its slice with its own solver loop. Called inside a caller's ``jit``,
     ``vmap`` or ``grad`` it runs where the caller's program runs.
 

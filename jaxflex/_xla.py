@@ -1,22 +1,20 @@
-"""XLA:CPU settings of jaxflex's programs. No JAX import: ``__init__`` runs this first.
+"""XLA:CPU settings of jaxflex's programs. No JAX import, so it can run before JAX starts.
 
-Two settings, both measured on the paper robot (benchmarks/README.md, sessions 3
-and 5), both switched off with ``JAXFLEX_XLA_FLAGS=0``, and neither applied where the
-user's own ``XLA_FLAGS`` names the flag:
+Two settings, both measured on the paper robot (their A/B runs are in
+benchmarks/archive/RESULTS-2026-12-14.md), both switched off with ``JAXFLEX_XLA_FLAGS=0``, and neither applied
+where the user's own ``XLA_FLAGS`` names the flag:
 
-* **the plain scheduler**, for every program (``XLA_FLAGS``, set at import):
-  ``--xla_cpu_enable_concurrency_optimized_scheduler=false``. The right-hand side is
-  about a hundred tiny kernels, and running them side by side costs more in
-  synchronization than it gains: the paper maneuver in 0.36 s instead of 0.54 s.
+* **the plain scheduler**, for every program (``XLA_FLAGS``, added by
+  :func:`jaxflex.configure`): ``--xla_cpu_enable_concurrency_optimized_scheduler=false``.
+  The right-hand side is about a hundred tiny kernels, and running them side by side
+  costs more in synchronization than it gains.
 * **the classic elemental code generator**, for the forward simulation programs only
   (``simulate``, ``simulate_batch``, ``monte_carlo``), as a per-program compiler
   option: ``xla_cpu_use_fusion_emitters = False`` instead of XLA:CPU's MLIR fusion
-  emitters. ``simulate``'s XLA compile takes 10-11 s instead of 19 s (13 vs 23 s CPU)
-  and monte_carlo's 31-40 s CPU instead of 45-47, with the same run time and the same
-  results to the last digit. It is not set for gradient programs (the tuner's): there
-  the classic generator compiled no faster and made a gradient step 20-60% slower
-  (1.21-1.24 s against 0.75-1.01 s). Verified on jaxlib 0.10 only, so set only there:
-  XLA rejects an option it does not know.
+  emitters. It compiles them faster, with the same run time and the same results to
+  the last digit. It is not set for gradient programs (the tuner's): there the
+  classic generator compiles no faster and makes a gradient step slower. Verified on
+  jaxlib 0.10 only, so set only there: XLA rejects an option it does not know.
 
 It also holds what :func:`jaxflex.configure`'s ``cpu_devices`` reads: the cores this
 process may use (:func:`usable_cores`) and the device count the user's own

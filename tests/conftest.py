@@ -9,7 +9,10 @@ import jaxflex
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
-jaxflex.configure()
+# One CPU device per test process: the README's test command runs two processes on
+# the machine's cores already, and the tests that spread over several devices start
+# their own subprocesses with a device count of their own.
+jaxflex.configure(cpu_devices=1)
 
 # Test modules that share compiled programs run on the same pytest-xdist worker (the
 # README's test command runs two): tests/test_tuning.py tunes the closed-loop problem
@@ -25,7 +28,8 @@ _SHARED_GROUP = {"test_tuning": "test_gradients", "test_notebooks": "test_reprod
 # (--durations); the groups not listed follow in file order.
 _GROUP_COST = {"test_montecarlo": 400, "test_reproduce": 330, "test_cli_tune": 300,
                "test_gradients": 250, "test_controllers": 140, "test_simulate": 120,
-               "test_cli_end_to_end": 150, "test_explore": 100, "test_mechanics": 40}
+               "test_cli_end_to_end": 150, "test_distributed": 120, "test_explore": 100,
+               "test_mechanics": 40}
 
 
 def pytest_collection_modifyitems(config, items):
