@@ -296,6 +296,11 @@ def test_limit_margin_backs_off_the_penalty_in_the_scored_window_only():
     over = 1.01 * L
     early = cost.rates(4.9, z, zd, over, y_ref)
     assert float(early[3]) == pytest.approx(float(early[4]), rel=1e-12) and early[4] > 0
+    # A switch before t_from starts the margin at the switch (the gains act from there).
+    switched = tn.running_cost(w, robot, t_switch=4.0)
+    assert float(switched.rates(4.5, z, zd, inside, y_ref)[3]) > 0.0
+    assert float(switched.rates(3.9, z, zd, inside, y_ref)[3]) == 0.0
+    assert float(tn.running_cost(w, robot, t_switch=6.0).margin_from) == 5.0
 
 
 def test_normalized_weights_leave_out_exact_terms():

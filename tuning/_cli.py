@@ -109,9 +109,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "|u_k| (per maneuver of the batch; with --resample the largest over "
                         "the first batch), or none")
     parser.add_argument("--limit-margin", type=finite_float(0), default=0.0, metavar="M",
-                        help="relative back-off of the penalty from the limits in the scored "
-                        "window (from --loss-from on): it holds |u_k| to (1 - M) times the "
-                        "limit there, while the selection still tests the limits themselves")
+                        help="relative back-off of the penalty from the limits where the gains "
+                        "act (from the switch, or --loss-from if earlier): it holds |u_k| to "
+                        "(1 - M) times the limit there, while the selection still tests the "
+                        "limits themselves")
     parser.add_argument("--limit-weight", type=positive, default=1e6,
                         metavar="W", help="weight of the limit penalty, 1/s, on the squared "
                         "relative excess (the switch's input jump lasts a few ms)")

@@ -96,12 +96,13 @@ class LossWeights(eqx.Module):
             (0, 1] of the softplus penalty, in units of the relative excess.
         t_from: the tracking, elastic and effort integrals start at this time, s
             (default 0). The limit penalty always covers the whole horizon.
-        limit_margin: relative back-off of the penalty, in [0, 1): from ``t_from`` on
-            (the scored window, where the tuned gains act) the penalty holds
+        limit_margin: relative back-off of the penalty, in [0, 1): from the switch
+            on, or from ``t_from`` if that is earlier (where the tuned gains act), the
+            penalty holds
             ``|u_k|`` to ``(1 - limit_margin) L_k``, so that a design which sits on
             the penalty's boundary keeps a margin to the limits themselves (which the
-            feasibility check, :data:`FEASIBILITY_TOLERANCE`, measures). Before
-            ``t_from`` it holds the limits themselves: there the peaks are the
+            feasibility check, :data:`FEASIBILITY_TOLERANCE`, measures). Before that it
+            holds the limits themselves: there the peaks are the
             inverse controller's tracking of the reference, which the untuned
             design sets the limits by and no gain but ``lambda_e`` moves, so a margin
             there would charge what the tuning cannot remove. Default 0.
@@ -299,20 +300,23 @@ class RunningCost(eqx.Module):
     Attributes:
         weights: the :class:`LossWeights`.
         k1: the modal stiffnesses ``diag K1``, N/m, shape (nq,).
+        margin_from: the time from which the penalty holds the backed-off limits
+            (``LossWeights.limit_margin``), s.
         p: the number of outputs (static).
     """
 
     weights: LossWeights
     k1: Float[Array, " nq"]
+    margin_from: Float[Array, ""]
     p: int = eqx.field(static=True)
 
     def rates(self, t, z, zd, u, y_ref) -> Float[Array, " 5"]:
         """The unweighted integrands at time ``t``: tracking, elastic, effort, limit
-        (with the margin from ``t_from`` on) and the check (without it)."""
+        (with the margin from ``margin_from`` on) and the check (without it)."""
         q = z[self.p :]
         e = z[: self.p] - y_ref
         w = self.weights
-        margin = jnp.where(t >= w.t_from, w.limit_margin, 0.0)
+        margin = jnp.where(t >= self.margin_from, w.limit_margin, 0.0)
         return jnp.stack([
             jnp.sum(e**2),
             0.5 * jnp.sum(self.k1 * q**2),
@@ -328,14 +332,18 @@ class RunningCost(eqx.Module):
         return jnp.where(t >= w.t_from, scored, 0.0) + w.limit * r[3] + w.limit_probe * r[4]
 
 
-def running_cost(weights: LossWeights, robot: jf.Robot) -> RunningCost:
+def running_cost(weights: LossWeights, robot: jf.Robot, t_switch=None) -> RunningCost:
     """The running cost of ``weights`` for ``robot`` (elastic energy from its ``K1``).
 
     Works with a traced (perturbed) robot: ``K1`` is read off
-    :func:`jaxflex.stiffness_matrix`.
+    :func:`jaxflex.stiffness_matrix`. ``t_switch`` (s; ``None`` for a design without
+    a switch) moves the start of the limit margin forward to the switch where it comes
+    before ``t_from``.
     """
     K = jf.stiffness_matrix(robot)
-    return RunningCost(weights=weights, k1=jnp.diagonal(K)[robot.p :], p=robot.p)
+    start = weights.t_from if t_switch is None else jnp.minimum(weights.t_from, t_switch)
+    return RunningCost(weights=weights, k1=jnp.diagonal(K)[robot.p :],
+                       margin_from=jnp.asarray(start, dtype=float), p=robot.p)
 
 
 def make_adjoint(name: str, checkpoints: int | None = None) -> diffrax.AbstractAdjoint:
@@ -402,7 +410,7 @@ _SOLVER = diffrax.Tsit5()
 
 def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions):
     """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad)."""
-    cost = running_cost(weights, robot)
+    cost = running_cost(weights, robot, controller.switch_time())
     # Tsit5 in both phases: the reverse pass through jaxflex.StiffSwitch's implicit
     # stages (the composite default after the switch) is not finite on the paper robot,
     # and the tuner's figures and gradient checks are those of the explicit solve.
