@@ -115,6 +115,14 @@ SOLVERS = {
     "default": (lambda d: "per_phase", dict(rtol=1e-6, atol=1e-9)),  # jaxflex's choice per phase
     "default7": (lambda d: "per_phase", dict(rtol=1e-7, atol=1e-9)),  # ... at simulate's tolerances
     "tsit5": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9)),
+    # Tsit5, then StiffSwitch after the switch whatever the stabilizer (per_phase keeps
+    # Tsit5 for the decoupled and velocity designs), and variants of its settings.
+    "stiff": (lambda d: _stiff(d), dict(rtol=1e-6, atol=1e-9)),
+    "stiff7": (lambda d: _stiff(d), dict(rtol=1e-7, atol=1e-9)),
+    "stiff-s9": (lambda d: _stiff(d, safety=0.9), dict(rtol=1e-6, atol=1e-9)),
+    "stiff-s6": (lambda d: _stiff(d, safety=0.6), dict(rtol=1e-6, atol=1e-9)),
+    "stiff-c3": (lambda d: _stiff(d, chord_iterations=3), dict(rtol=1e-6, atol=1e-9)),
+    "stiff-k05": (lambda d: _stiff(d, contraction=0.5), dict(rtol=1e-6, atol=1e-9)),
     "tsit5-7": (lambda d: d.Tsit5(), dict(rtol=1e-7, atol=1e-9)),
     "dopri5": (lambda d: d.Dopri5(), dict(rtol=1e-6, atol=1e-9)),
     "fixed": (lambda d: d.Tsit5(), dict(dt=1e-3)),  # fixed-step Tsit5, dt = 1 ms
@@ -125,6 +133,12 @@ SOLVERS = {
     "tsit5-pi33": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9, _pid=(0.3, 0.3))),
     "tsit5-pi43": (lambda d: d.Tsit5(), dict(rtol=1e-6, atol=1e-9, _pid=(0.4, 0.3))),
 }
+
+
+def _stiff(diffrax, **settings):
+    import jaxflex as jf
+
+    return diffrax.Tsit5(), jf.StiffSwitch(**settings)
 
 
 class _patched_pid:
