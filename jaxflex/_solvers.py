@@ -16,7 +16,7 @@ dominant eigenvalue, the implicit ESDIRK (default Kvaerno5's tableau) beyond it.
 ``Y = r + h γ f(t, Y)`` are solved by chord iterations with one matrix,
 ``(I - h γ L) ΔY = -(Y - r - h γ f(t, Y))`` with a Jacobian ``L`` reused from step to
 step: a fixed number of iterations per stage (each one right-hand-side evaluation
-and one substitution) and one factorization per step. The iteration converges to
+and one product with the inverse) and one inversion per step. The iteration converges to
 the ESDIRK's own stage values whatever ``L`` is (``L`` only sets how fast); where it
 contracts too slowly, the step is taken again with the Jacobian at its start, which
 later steps reuse. The distance left to each stage's solution (the contraction
@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._linalg import gauss_factor, gauss_substitute
+from ._linalg import _eliminate, matvec
 
 __all__ = ["StiffSwitch"]
 
@@ -128,6 +128,23 @@ def _dominant_eigenvalue(L, iterations=60):
     root = jnp.sqrt((0.25 * alpha**2 + beta).astype(jnp.complex128))
     lam = jnp.where(jnp.abs(half + root) >= jnp.abs(half - root), half + root, half - root)
     return jnp.where(jnp.isfinite(lam), lam, jnp.linalg.norm(u).astype(jnp.complex128))
+
+
+def _inverse(M):
+    """``M⁻¹`` by Gauss–Jordan elimination of ``[M | I]`` with partial pivoting, then
+    back substitution by rows (elementwise, no LAPACK call). A chord iteration's solve
+    with it is one matrix-vector product, where a factorization's forward and back
+    substitution take one small operation per entry."""
+    n = M.shape[-1]
+    Ab, _, _ = _eliminate(jnp.concatenate([M, jnp.eye(n, dtype=M.dtype)], axis=1), n)
+    U, C = Ab[:, :n], Ab[:, n:]
+    rows = [None] * n
+    for i in reversed(range(n)):
+        r = C[i]
+        if i + 1 < n:
+            r = r - matvec(jnp.stack(rows[i + 1:]).T, U[i, i + 1:])
+        rows[i] = r / U[i, i]
+    return jnp.stack(rows)
 
 
 def _jacobian(f, t, y):
@@ -278,7 +295,7 @@ class StiffSwitch(diffrax.AbstractAdaptiveSolver):
         s = c.shape[0]
         gamma = float(a[1, 1])
         n = y.shape[0]
-        U, steps, _ = gauss_factor(jnp.eye(n) - (h * gamma) * L)
+        W = _inverse(jnp.eye(n) - (h * gamma) * L)
         iters = self.chord_iterations
         # Passes: each implicit stage's chord iterations, then the slope at the end.
         stage_of = jnp.asarray([i for i in range(1, s) for _ in range(iters)] + [s - 1])
@@ -296,7 +313,7 @@ class StiffSwitch(diffrax.AbstractAdaptiveSolver):
             # Predictor: the stage's explicit part plus the previous stage's slope.
             Y = jnp.where(first[p], r + (h * gamma) * K[i - 1], Y)
             F = f(t0 + times[i] * h, Y)
-            delta = -gauss_substitute(U, steps, Y - r - (h * gamma) * F)
+            delta = -matvec(W, Y - r - (h * gamma) * F)
             Y_new = jnp.where(end[p], Y, Y + delta)
             K = jnp.where(last[p], K.at[i].set((Y_new - r) / (h * gamma)), K)
             # The convergence measures only feed the error estimate and the choice of
