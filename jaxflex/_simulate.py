@@ -378,12 +378,14 @@ def phase_solvers(controller, solver=None) -> tuple:
     bound an explicit step long after they have decayed: there :class:`StiffSwitch`
     takes explicit steps while they are stable and implicit ones beyond
     (jaxflex/_solvers.py). It takes about half the right-hand-side work of Tsit5 on the
-    paper maneuver at the same accuracy (benchmarks/README.md), but it is not the
-    default: its reverse-mode gradients are not finite on the paper robot, and its
-    choice between an explicit and an implicit step can change with rounding that
-    differs by batch shape, so a Monte Carlo sample's steps would depend on its
-    chunk. The decoupled and velocity stabilizers keep the inverse controller on and
-    their lightly damped modes set the step for accuracy: they keep Tsit5.
+    paper maneuver at the same accuracy, with gradients checked against finite
+    differences and, under ``vmap``, steps of a sample that do not depend on its
+    batch. It is not the default because its programs compile for about four times as
+    long as Tsit5's (benchmarks/README.md): a few runs, a test suite or a first
+    notebook run pay more in compiling than they save in stepping, while the
+    explorer, which re-runs one compiled program many times, uses it. The decoupled
+    and velocity stabilizers keep the inverse controller on and their lightly damped
+    modes set the step for accuracy: they keep Tsit5.
 
     One diffrax solver is used for every phase; a pair ``(before, after)`` gives each
     phase of a switched law its own (a single-phase law uses ``before``).

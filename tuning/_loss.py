@@ -411,9 +411,9 @@ _SOLVER = diffrax.Tsit5()
 def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions):
     """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad)."""
     cost = running_cost(weights, robot, controller.switch_time())
-    # Tsit5 in both phases: the reverse pass through jaxflex.StiffSwitch's implicit
-    # stages (the composite default after the switch) is not finite on the paper robot,
-    # and the tuner's figures and gradient checks are those of the explicit solve.
+    # Tsit5 in both phases: a reverse pass through jaxflex.StiffSwitch's implicit
+    # stages compiles for far longer than the explicit solve's, and the tuner's
+    # figures and gradient checks are those of the explicit solve.
     traj = jf.simulate(
         robot, maneuver, controller, options.t_final, n_save=options.n_save, solver=_SOLVER,
         rtol=options.rtol, atol=options.atol, max_steps=options.max_steps,
