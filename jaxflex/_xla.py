@@ -1,8 +1,9 @@
 """XLA:CPU settings of jaxflex's programs. No JAX import, so it can run before JAX starts.
 
 Two settings, both measured on the paper robot (their A/B runs are in
-benchmarks/archive/RESULTS-2026-12-14.md), both switched off with ``JAXFLEX_XLA_FLAGS=0``, and neither applied
-where the user's own ``XLA_FLAGS`` names the flag:
+benchmarks/archive/RESULTS-2026-12-14.md), both switched off with
+``JAXFLEX_XLA_FLAGS=0``, and neither applied where the user's own ``XLA_FLAGS`` names
+the flag:
 
 * **the plain scheduler**, for every program (``XLA_FLAGS``, added by
   :func:`jaxflex.configure`): ``--xla_cpu_enable_concurrency_optimized_scheduler=false``.
