@@ -59,8 +59,6 @@ from jax.flatten_util import ravel_pytree
 
 from ._linalg import _eliminate, matvec
 
-__all__ = ["StiffSwitch"]
-
 _EXPLICIT = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
 _IMPLICIT = {"kvaerno3": diffrax.Kvaerno3, "kvaerno4": diffrax.Kvaerno4,
              "kvaerno5": diffrax.Kvaerno5}
