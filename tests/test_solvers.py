@@ -7,7 +7,6 @@ per phase, tip deflections against a Dopri8 reference) are benchmarks/README.md'
 """
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,36 +142,57 @@ def test_stiff_switch_gradient_of_a_batch_whose_samples_end_apart_is_finite():
         np.testing.assert_allclose(grads[1][i], fd, rtol=1e-4)
 
 
-@pytest.mark.slow
-def test_per_phase_steps_of_a_sample_do_not_depend_on_its_batch():
-    """The same maneuvers simulated (composite, solver="per_phase") in two batches of
-    different composition, with the compiler options of monte_carlo's chunk program:
-    bitwise the same trajectories and step counts."""
+def _solve_scaled(stiffness, damping, solver=StiffSwitch()):
+    """The test system with its fast pair scaled by ``stiffness`` (at 1e-2, eigenvalues
+    -2 +- 4.8j: the explicit steps are never stability-bound)."""
+    def field(t, y, args):
+        scale, c = args
+        fast, slow = y
+        return (scale * (FAST @ fast) + jnp.array([jnp.cos(t), 0.0]),
+                jnp.array([slow[1], -4.0 * slow[0] - c * slow[1] + 0.1 * jnp.sin(slow[0])]))
+
+    y0 = (jnp.array([1.0, 0.0]), jnp.array([1.0, 0.0]))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field), solver, 0.0, 3.0, 1e-4, y0, args=(stiffness, damping),
+        saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, 3.0, 7)),
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=10_000,
+    )
+    return sol.ys, sol.stats["num_steps"]
+
+
+def test_a_sample_s_steps_do_not_depend_on_its_batch():
+    """StiffSwitch chooses explicit or implicit steps per sample: under ``vmap`` (with
+    the compiler options of monte_carlo's chunk program) a non-stiff sample gives the
+    same bits beside stiff samples as beside non-stiff ones only, and a stiff one the
+    same beside non-stiff samples as beside stiff ones only. A choice made for the whole
+    batch (implicit where any sample needs it, or only where all do) changes them."""
     from jaxflex._montecarlo import _CHUNK_COMPILER_OPTIONS
 
-    robot = jf.Robot.paper()
-    nominal = jf.Maneuver.paper()
-    controller = jf.paper_controller(robot, "composite", t_switch=0.25)
-    prepared = jf.Prepared(controller, controller.prepare(robot, nominal))
-    rng = np.random.default_rng(3)
-    y0 = np.asarray(nominal.y0) + rng.uniform(-1, 1, (12, nominal.y0.shape[0])) * [
-        0.5, 0.5, 0.1, 0.1, 0.1]
-
-    @jax.jit
-    def simulate_all(y0s):
-        def one(y0):
-            maneuver = eqx.tree_at(lambda m: m.y0, nominal, y0)
-            traj = jf.simulate(robot, maneuver, prepared, 0.5, n_save=11, solver="per_phase",
-                               rtol=1e-6, atol=1e-9, max_steps=1000, throw=False)
-            return traj.z, traj.phase_steps, traj.status
-
-        return jax.vmap(one)(y0s)
-
-    program = simulate_all.lower(jnp.asarray(y0[:8])).compile(
+    solve = jax.jit(jax.vmap(_solve_scaled))
+    stiff, mild = 1.0, 1e-2
+    dampings = jnp.linspace(0.2, 0.9, 8)
+    program = solve.lower(jnp.ones(8), dampings).compile(
         compiler_options=_CHUNK_COMPILER_OPTIONS)
-    first = program(jnp.asarray(y0[:8]))
-    # Samples 3, 2, 1, 0 (reversed) beside four others.
-    second = program(jnp.asarray(np.concatenate([y0[3::-1], y0[8:]])))
-    assert np.all(np.asarray(first[2]) == 0) and np.all(np.asarray(second[2]) == 0)
-    for a, b in zip(first, second):
-        assert np.array_equal(np.asarray(a)[:4], np.asarray(b)[3::-1])
+
+    def run(scales, order):
+        ys, steps = program(jnp.asarray(scales), dampings[np.asarray(order)])
+        return jax.tree.map(np.asarray, ys), np.asarray(steps)
+
+    order = [0, 1, 2, 3, 4, 5, 6, 7]
+    mixed = run([mild, stiff] * 4, order)  # samples 0, 2 mild; 1, 3 stiff
+    all_mild = run([mild] * 8, [2, 3, 0, 1, 4, 5, 6, 7])  # samples 0 and 2 at 2 and 0
+    all_stiff = run([stiff] * 8, [3, 2, 1, 0, 4, 5, 6, 7])  # samples 1 and 3 at 2 and 0
+    # The two kinds take different paths: the stiff samples take implicit steps, fewer
+    # than Tsit5's stability-bound ones (547 against 842); the mild ones, as many.
+    tsit5 = np.asarray(jax.jit(jax.vmap(lambda s, c: _solve_scaled(s, c, diffrax.Tsit5())[1]))(
+        jnp.asarray([mild, stiff] * 4), dampings))
+    assert np.all(mixed[1][1::2] < 0.75 * tsit5[1::2]), (mixed[1], tsit5)
+    assert np.all(np.abs(mixed[1][0::2] - tsit5[0::2]) <= 0.1 * tsit5[0::2]), (mixed[1], tsit5)
+    for i, j in ((0, 2), (2, 0)):  # mild sample i of the mixed batch sits at j
+        assert mixed[1][i] == all_mild[1][j]
+        for a, b in zip(mixed[0], all_mild[0]):
+            assert np.array_equal(a[i], b[j])
+    for i, j in ((1, 2), (3, 0)):  # stiff sample i sits at j
+        assert mixed[1][i] == all_stiff[1][j]
+        for a, b in zip(mixed[0], all_stiff[0]):
+            assert np.array_equal(a[i], b[j])
