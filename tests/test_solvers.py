@@ -19,16 +19,20 @@ from jaxflex._solvers import StiffSwitch, _dominant_eigenvalue, stability_bounda
 FAST = jnp.array([[-200.0, 480.0], [-480.0, -200.0]])
 
 
-def _field(t, y, damping):
+def _field(t, y, args):
+    """The test system; ``args = (stiffness, damping)``, the fast pair scaled by the
+    stiffness (at 1e-2, eigenvalues -2 +- 4.8j: explicit steps are never
+    stability-bound)."""
+    stiffness, damping = args
     fast, slow = y
-    return (FAST @ fast + jnp.array([jnp.cos(t), 0.0]),
+    return (stiffness * (FAST @ fast) + jnp.array([jnp.cos(t), 0.0]),
             jnp.array([slow[1], -4.0 * slow[0] - damping * slow[1] + 0.1 * jnp.sin(slow[0])]))
 
 
-def _solve(solver, damping, t1=5.0):
+def _solve(solver, damping, t1=5.0, stiffness=1.0):
     y0 = (jnp.array([1.0, 0.0]), jnp.array([1.0, 0.0]))
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_field), solver, 0.0, t1, 1e-4, y0, args=damping,
+        diffrax.ODETerm(_field), solver, 0.0, t1, 1e-4, y0, args=(stiffness, damping),
         saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, t1, 11)),
         stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=100_000,
     )
@@ -108,7 +112,7 @@ def test_phase_solvers_default_and_override():
 def _solve_to_end(t0, t1, damping):
     y0 = (jnp.array([1.0, 0.0]), jnp.array([1.0, 0.0]))
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_field), StiffSwitch(), t0, t1, 1e-4, y0, args=damping,
+        diffrax.ODETerm(_field), StiffSwitch(), t0, t1, 1e-4, y0, args=(1.0, damping),
         saveat=diffrax.SaveAt(t1=True),
         stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=10_000,
     )
@@ -142,24 +146,6 @@ def test_stiff_switch_gradient_of_a_batch_whose_samples_end_apart_is_finite():
         np.testing.assert_allclose(grads[1][i], fd, rtol=1e-4)
 
 
-def _solve_scaled(stiffness, damping, solver=StiffSwitch()):
-    """The test system with its fast pair scaled by ``stiffness`` (at 1e-2, eigenvalues
-    -2 +- 4.8j: the explicit steps are never stability-bound)."""
-    def field(t, y, args):
-        scale, c = args
-        fast, slow = y
-        return (scale * (FAST @ fast) + jnp.array([jnp.cos(t), 0.0]),
-                jnp.array([slow[1], -4.0 * slow[0] - c * slow[1] + 0.1 * jnp.sin(slow[0])]))
-
-    y0 = (jnp.array([1.0, 0.0]), jnp.array([1.0, 0.0]))
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field), solver, 0.0, 3.0, 1e-4, y0, args=(stiffness, damping),
-        saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, 3.0, 7)),
-        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=10_000,
-    )
-    return sol.ys, sol.stats["num_steps"]
-
-
 def test_a_sample_s_steps_do_not_depend_on_its_batch():
     """StiffSwitch chooses explicit or implicit steps per sample: under ``vmap`` (with
     the compiler options of monte_carlo's chunk program) a non-stiff sample gives the
@@ -168,7 +154,7 @@ def test_a_sample_s_steps_do_not_depend_on_its_batch():
     batch (implicit where any sample needs it, or only where all do) changes them."""
     from jaxflex._montecarlo import _CHUNK_COMPILER_OPTIONS
 
-    solve = jax.jit(jax.vmap(_solve_scaled))
+    solve = jax.jit(jax.vmap(lambda s, c: _solve(StiffSwitch(), c, 3.0, s)))
     stiff, mild = 1.0, 1e-2
     dampings = jnp.linspace(0.2, 0.9, 8)
     program = solve.lower(jnp.ones(8), dampings).compile(
@@ -184,7 +170,7 @@ def test_a_sample_s_steps_do_not_depend_on_its_batch():
     all_stiff = run([stiff] * 8, [3, 2, 1, 0, 4, 5, 6, 7])  # samples 1 and 3 at 2 and 0
     # The two kinds take different paths: the stiff samples take implicit steps, fewer
     # than Tsit5's stability-bound ones (547 against 842); the mild ones, as many.
-    tsit5 = np.asarray(jax.jit(jax.vmap(lambda s, c: _solve_scaled(s, c, diffrax.Tsit5())[1]))(
+    tsit5 = np.asarray(jax.jit(jax.vmap(lambda s, c: _solve(diffrax.Tsit5(), c, 3.0, s)[1]))(
         jnp.asarray([mild, stiff] * 4), dampings))
     assert np.all(mixed[1][1::2] < 0.75 * tsit5[1::2]), (mixed[1], tsit5)
     assert np.all(np.abs(mixed[1][0::2] - tsit5[0::2]) <= 0.1 * tsit5[0::2]), (mixed[1], tsit5)
