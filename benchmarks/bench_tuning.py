@@ -14,7 +14,8 @@ logit of t_s) and gets the same budget, counted in forward-simulation equivalent
 one loss evaluation is 1; one value-and-gradient is its CPU time divided by a forward
 evaluation's, measured in this run, interleaved (``cost_ratio``).
 
-1. Adam (the tuner's default optimizer), ``--steps`` steps;
+1. Adam (the tuner's default optimizer), ``--steps`` steps, with ``--backtrack K``
+   halvings toward its last feasible iterate (each one a step of the budget);
 2. L-BFGS (``optax.lbfgs`` with its zoom line search), stepped until it has spent
    Adam's CPU time;
 3. CMA-ES (pycma, ``pip install cma``; the ``bench`` extra), ``sigma0 = --sigma`` in
@@ -71,6 +72,9 @@ def main(argv=None) -> int:
     ap.add_argument("--limit-margin", type=float, default=0.0,
                     help="the default objective's back-off from the limits (tune --limit-margin)")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam's step size")
+    ap.add_argument("--backtrack", type=int, default=0,
+                    help="Adam's halvings toward its last feasible iterate "
+                    "(tuning.TuneConfig.backtrack; 0: the penalty alone)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -86,7 +90,8 @@ def main(argv=None) -> int:
     def config(name="adam"):
         return tn.TuneConfig(stabilizer=args.stabilizer, options=options, t_switch=5.0,
                              batch_size=batch, resample=False, seed=args.seed,
-                             learning_rate=args.lr, optimizer_name=name)
+                             learning_rate=args.lr, optimizer_name=name,
+                             backtrack=args.backtrack if name == "adam" else 0)
 
     c0, w0 = _clock()
     tuner = tn.Tuner(robot, maneuver, config(), limit_margin=args.limit_margin)
@@ -170,6 +175,7 @@ def main(argv=None) -> int:
             out["methods"]["adam"] = {
                 "loss": forward(res.params), "selected_step": res.selected_step,
                 "evaluations": args.steps, "cpu_s": adam_cpu, "wall_s": b[1] - a[1],
+                "backtracks": int(sum(r["backtrack"] for r in res.history)),
                 "median_step_wall_s": float(np.median(steps_cpu[1:])),
                 "step_over_value_and_grad": float(np.median(steps_cpu[1:]) / np.median(vg_wall)),
                 "history": [r["loss"] for r in res.history],

@@ -133,6 +133,95 @@ def test_non_finite_update_is_skipped_and_logged(caplog):
     assert tuner.params is before
 
 
+def _fake_evaluation(feasible):
+    """A stand-in for ``Tuner.value_and_grad``: a loss that falls with every call
+    (1/2, 1/3, ...), a unit gradient on every parameter, and a check integral of 0
+    where ``feasible(params)`` else 1."""
+    calls = []
+
+    def value_and_grad(params, batch):
+        calls.append(1)
+        loss = 1.0 / (1 + len(calls))
+        terms = {k: jnp.asarray(loss / len(tn.TERMS)) for k in tn.TERMS}
+        terms["limit_excess"] = jnp.asarray(0.0 if feasible(params) else 1.0)
+        aux = {"losses": jnp.full(BATCH_COMPOSITE, loss), "status": jnp.zeros(BATCH_COMPOSITE)}
+        return jnp.asarray(loss), terms, jax.tree.map(jnp.ones_like, params), aux
+
+    return value_and_grad
+
+
+def _offset(params, origin):
+    return np.concatenate([np.ravel(np.asarray(a) - np.asarray(b)) for a, b in
+                           zip(jax.tree.leaves(params), jax.tree.leaves(origin))])
+
+
+def hinge_tuner(**kw):
+    """A tuner of the tests' problem with the hinge penalty (whose check decides)."""
+    robot, maneuver, weights = tiny_problem()
+    return tn.Tuner(robot, maneuver, config(**kw), weights=weights.replace(limit_softness=0.0))
+
+
+def test_backtracking_halves_toward_the_last_feasible_iterate(tmp_path):
+    """Only the start is feasible: step 1 moves by Δ, steps 2 and 3 halve it (Δ/2, Δ/4)
+    without touching the optimizer state, step 4 (out of halvings) follows the
+    gradient; a checkpoint keeps the anchor and the halving count."""
+    tuner = hinge_tuner(backtrack=2)
+    start = tuner.params
+    tuner.value_and_grad = _fake_evaluation(lambda p: np.all(_offset(p, start) == 0))
+    rows = [tuner.step()]
+    delta = _offset(tuner.params, start)
+    assert np.all(delta != 0) and rows[0]["feasible"] == 1 and rows[0]["backtrack"] == 0
+    state = tuner.opt_state
+    for k in (1, 2):
+        rows.append(tuner.step())
+        assert rows[-1]["feasible"] == 0 and rows[-1]["backtrack"] == 1 and tuner.halvings == k
+        np.testing.assert_allclose(_offset(tuner.params, start), delta / 2**k, rtol=1e-12)
+        assert tuner.opt_state is state
+    tuner.save(tmp_path)
+    resumed = hinge_tuner(backtrack=2)
+    resumed.restore(tmp_path)
+    assert resumed.halvings == 2
+    np.testing.assert_array_equal(_offset(resumed.anchor, start), 0)
+    np.testing.assert_array_equal(_offset(resumed.params, tuner.params), 0)
+    rows.append(tuner.step())
+    assert rows[-1]["backtrack"] == 0 and tuner.halvings == 0 and tuner.opt_state is not state
+    assert not np.allclose(_offset(tuner.params, start), delta / 4)
+    assert tuner.selected()[1] == 0  # the start: the one feasible iterate
+
+
+def test_backtracking_resumes_from_a_feasible_midpoint():
+    """Iterates within half of the first step of the start are feasible: one halving
+    lands inside, and the next update starts from that midpoint, which is selected."""
+    tuner = hinge_tuner(backtrack=3)
+    start = tuner.params
+    tuner.value_and_grad = _fake_evaluation(lambda p: True)
+    tuner.step()
+    reach = 0.75 * np.max(np.abs(_offset(tuner.params, start)))
+    tuner.reset()
+    tuner.value_and_grad = _fake_evaluation(
+        lambda p: np.max(np.abs(_offset(p, start))) <= reach)
+    first, second, third = tuner.step(), tuner.step(), tuner.step()
+    assert (first["backtrack"], second["backtrack"], third["backtrack"]) == (0, 1, 0)
+    assert third["feasible"] == 1 and tuner.halvings == 0
+    assert tuner.selected()[1] == 2  # the midpoint, scored at step 3
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(backtrack=-1), "backtrack"),
+    (dict(backtrack=True), "backtrack"),
+    (dict(backtrack=2, resample=True), "resample"),
+    (dict(backtrack=2, optimizer_name="lbfgs"), "lbfgs"),
+])
+def test_bad_backtracking_is_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        config(**kwargs)
+
+
+def test_backtracking_under_a_soft_penalty_is_refused():
+    with pytest.raises(ValueError, match="limit_softness"):
+        make_tuner(backtrack=2)  # the tests' weights: softness 0.05
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(stabilizer="bogus"), "stabilizer"),
     (dict(stabilizer="none"), "stabilizer"),
@@ -212,6 +301,10 @@ def test_cli_refuses_bad_options_before_compiling(tmp_path, capsys):
         assert len(err) == 1 and flag in err[0] and value in err[0], err
     assert main(["tune", "--t-switch", "50", "--out", str(tmp_path)]) == 2
     assert "--t-switch" in capsys.readouterr().err
+    for extra in (["--resample", "--batch", "3"], ["--optimizer", "lbfgs"]):
+        assert main(["tune", "--backtrack", "2", *extra, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--backtrack 2" in err[0] and extra[0] in err[0], err
     assert main(["tune", "--resume", "--out", str(tmp_path / "new")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
 

@@ -113,6 +113,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "act (from the switch, or --loss-from if earlier): it holds |u_k| to "
                         "(1 - M) times the limit there, while the selection still tests the "
                         "limits themselves")
+    parser.add_argument("--backtrack", type=int_in_range(0, 30), default=0, metavar="K",
+                        help="treat the limits as a constraint too: a step that lands outside "
+                        "them is halved toward the last feasible iterate, up to K times "
+                        "(each halving costs one step), before the penalty's gradient takes "
+                        "over; 0 (default): the penalty alone. Not with --resample or "
+                        "--optimizer lbfgs")
     parser.add_argument("--limit-weight", type=positive, default=1e6,
                         metavar="W", help="weight of the limit penalty, 1/s, on the squared "
                         "relative excess (the switch's input jump lasts a few ms)")
@@ -154,6 +160,12 @@ def _check_args(args) -> Path:
         raise UsageError(
             f"--optimizer lbfgs with --batch {args.batch} --resample: a line search needs "
             "a deterministic loss (leave out --resample)"
+        )
+    if args.backtrack and ((args.resample and args.batch > 1) or args.optimizer == "lbfgs"):
+        raise UsageError(
+            f"--backtrack {args.backtrack} with "
+            f"{'--resample' if args.resample else '--optimizer lbfgs'}: halving toward a "
+            "feasible iterate needs a fixed batch and a step-size optimizer (use 0)"
         )
     if not args.limit_margin < 1:
         raise UsageError(f"--limit-margin {args.limit_margin}: expected 0 <= M < 1")
@@ -237,7 +249,8 @@ def run(args) -> int:
         stabilizer=args.stabilizer, options=options, t_switch=args.t_switch,
         batch_size=args.batch, resample=args.resample, seed=args.seed,
         learning_rate=args.lr,
-        checkpoint_every=args.checkpoint_every, optimizer_name=args.optimizer,
+        checkpoint_every=args.checkpoint_every, backtrack=args.backtrack,
+        optimizer_name=args.optimizer,
     )
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
           f"the first batch: limits and normalization ...", flush=True)

@@ -11,6 +11,16 @@ exactly the ``i``-th sample of ``jaxflex.monte_carlo(..., seed=seed)``. Step ``t
 through one Monte Carlo stream and never sees the same perturbed sample twice; a
 held-out set drawn with another seed (:func:`tuning.holdout`) is new to it.
 
+With ``TuneConfig.backtrack = K > 0`` the limits act as a constraint as well as a
+penalty. The tuner keeps the last feasible iterate as an anchor; a step that lands
+outside the limits is not followed (its gradient is the penalty's, which points back
+across a boundary that a squared hinge integrated in time cannot hold: its gradient
+vanishes there). Instead the next iterate is the midpoint between the anchor and the
+infeasible one, up to ``K`` halvings of the anchor's update, each costing one
+evaluation (a step of the run). After ``K`` the penalty's gradient takes over as
+without backtracking. The optimizer state stays that of the anchor's update while it
+halves, so Adam's moments never see the penalty's gradient of a rejected point.
+
 An update whose loss or gradient is not finite (a sample whose simulation failed, a
 NaN) is skipped: the parameters and optimizer state stay as they were, the count goes
 up and a log line says so.
@@ -75,7 +85,7 @@ logger = logging.getLogger("tuning")
 
 #: Columns of the history (history.csv), in order.
 HISTORY_COLUMNS = ("step", "loss", "loss_nominal", *TERMS, "limit_excess", "feasible",
-                   "grad_norm", "t_switch", "n_failed", "skipped", "time_s")
+                   "grad_norm", "t_switch", "n_failed", "skipped", "backtrack", "time_s")
 
 
 def draw_batch(robot: jf.Robot, maneuver: jf.Maneuver, size: int, *, seed: int = 0,
@@ -229,6 +239,14 @@ def _apply_update(optimizer, grads, opt_state, params):
     return eqx.apply_updates(params, updates), opt_state
 
 
+@eqx.filter_jit
+def _midpoint(a: TunableParams, b: TunableParams) -> TunableParams:
+    """The parameters halfway between ``a`` and ``b`` (every inexact leaf)."""
+    da, static = eqx.partition(a, eqx.is_inexact_array)
+    db = eqx.filter(b, eqx.is_inexact_array)
+    return eqx.combine(jax.tree.map(lambda x, y: 0.5 * (x + y), da, db), static)
+
+
 def _freeze(params: TunableParams, frozen: tuple[str, ...]) -> TunableParams:
     """``params`` with the groups in ``frozen`` cut from the gradient."""
     if "lambda_e" in frozen:
@@ -282,6 +300,11 @@ class TuneConfig:
         switch_lr_scale: factor on the steps of the switching time's logit in the
             default optimizer (:func:`default_optimizer`). Default 0.1.
         checkpoint_every: write a checkpoint every this many steps (and at the end).
+        backtrack: ``K >= 0``, the halvings toward the last feasible iterate that a step
+            landing outside the limits gets before the penalty's gradient takes over
+            (module docstring); 0 (default): the penalty alone. Needs a deterministic
+            loss (``batch_size = 1`` or ``resample=False``) and a step-size optimizer
+            (not ``"lbfgs"``).
         optimizer_name: ``"adam"`` (the default optimizer) or ``"lbfgs"``
             (``optax.lbfgs`` with its zoom line search; for the deterministic loss of a
             batch of 1), used when :class:`Tuner` gets no optimizer; otherwise a label
@@ -299,6 +322,7 @@ class TuneConfig:
     learning_rate: float = 0.05
     switch_lr_scale: float = 0.1
     checkpoint_every: int = 10
+    backtrack: int = 0
     optimizer_name: str = "adam"
 
     def __post_init__(self):
@@ -323,6 +347,20 @@ class TuneConfig:
             raise ValueError(f"scatter = {self.scatter!r}; expected a jaxflex.Scatter or None")
         if not isinstance(self.optimizer_name, str) or not self.optimizer_name:
             raise ValueError(f"optimizer_name = {self.optimizer_name!r}; expected a label")
+        if (not isinstance(self.backtrack, (int, np.integer)) or isinstance(self.backtrack, bool)
+                or self.backtrack < 0):
+            raise ValueError(f"backtrack = {self.backtrack!r}; expected an integer >= 0 "
+                             "(halvings toward the last feasible iterate; 0: none)")
+        if self.backtrack and self.resample and self.batch_size > 1:
+            raise ValueError(
+                f"backtrack = {self.backtrack} with resample=True; expected resample=False: "
+                "a feasible anchor is only one on a batch that every step scores"
+            )
+        if self.backtrack and self.optimizer_name == "lbfgs":
+            raise ValueError(
+                f"backtrack = {self.backtrack} with optimizer_name='lbfgs'; expected 0: "
+                "L-BFGS's line search chooses its own steps"
+            )
 
     @property
     def bounds(self) -> tuple[float, float]:
@@ -464,6 +502,11 @@ class Tuner:
         self.options = config.options
         self.line_search = (config.optimizer_name == "lbfgs") if line_search is None else bool(
             line_search)
+        if self.line_search and config.backtrack:
+            raise ValueError(
+                f"config.backtrack = {config.backtrack} with a line-search optimizer; "
+                "expected 0: the line search chooses its own steps"
+            )
         #: Parameter groups cut from the gradient: ``lambda_e`` when no sample starts
         #: off its reference (its gradient is then exactly zero).
         self.frozen = () if has_initial_errors(robot, maneuver, config.scatter,
@@ -472,6 +515,12 @@ class Tuner:
         if weights is None:
             weights = self.default_weights(t_from=t_from, limit_weight=limit_weight,
                                            limits=limits, limit_margin=limit_margin)
+        if config.backtrack and float(weights.limit_softness) > 0:
+            raise ValueError(
+                f"config.backtrack = {config.backtrack} with weights.limit_softness = "
+                f"{float(weights.limit_softness)!r}; expected the hinge (softness 0): under "
+                "a soft penalty every iterate counts as feasible, so none is halved"
+            )
         self.weights = weights
         self.reset()
 
@@ -547,6 +596,10 @@ class Tuner:
         self.n_skipped = 0
         self.history: list[dict] = []
         self.best = (self.init_params, 0, np.inf)  # (params, step, loss) of the selection
+        #: The last feasible iterate (None before the first) and the halvings of its
+        #: update done so far (``TuneConfig.backtrack``).
+        self.anchor: TunableParams | None = None
+        self.halvings = 0
 
     def fingerprint(self) -> str:
         """SHA-256 of the configuration: robot, maneuver, config, weights, start, optimizer."""
@@ -628,13 +681,22 @@ class Tuner:
         gnorm = float(np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in jax.tree.leaves(grads))))
         loss_f = float(loss)
         finite = np.isfinite(loss_f) and np.isfinite(gnorm)
+        backtrack = False
         if finite:
             if self.line_search:
                 self.params, self.opt_state = params, opt_state
-            else:
+            elif feasible or self.anchor is None or self.halvings >= self.config.backtrack:
+                if feasible:
+                    self.anchor, self.halvings = self.params, 0
+                elif self.anchor is not None:
+                    self.halvings = 0  # out of halvings: the penalty's gradient leads
                 self.params, self.opt_state = _apply_update(
                     self.optimizer, grads, self.opt_state, self.params
                 )
+            else:
+                backtrack = True
+                self.halvings += 1
+                self.params = _midpoint(self.anchor, self.params)
         else:
             self.n_skipped += 1
             logger.warning(
@@ -649,7 +711,7 @@ class Tuner:
                "loss_nominal": loss_f if losses is None else float(losses[0]),
                **{k: float(v) for k, v in terms.items()}, "feasible": int(feasible),
                "grad_norm": gnorm, "t_switch": float(self.params.t_switch()),
-               "n_failed": n_failed, "skipped": int(not finite),
+               "n_failed": n_failed, "skipped": int(not finite), "backtrack": int(backtrack),
                "time_s": time.perf_counter() - t0}
         self.history.append(row)
         return row
@@ -674,8 +736,11 @@ class Tuner:
         """Write a checkpoint of the current state into ``directory``."""
         save_checkpoint(
             directory, fingerprint=self.fingerprint(), step=self.step_count,
-            params=(self.params, self.best[0]), opt_state=self.opt_state,
-            key=np.asarray([self.best[1], self.config.seed], dtype=np.int64),
+            params=(self.params, self.best[0],
+                    self.init_params if self.anchor is None else self.anchor),
+            opt_state=self.opt_state,
+            key=np.asarray([self.best[1], self.config.seed, self.halvings,
+                            self.anchor is not None], dtype=np.int64),
             n_skipped=self.n_skipped,
             history=self.history + [{"selected_loss": self.best[2]}],
             config=self.config.as_dict(),
@@ -688,14 +753,17 @@ class Tuner:
             tuning.CheckpointError: none there, damaged, or another configuration's.
         """
         ck = load_checkpoint(directory, fingerprint=self.fingerprint(),
-                             params_template=(self.init_params, self.init_params),
+                             params_template=(self.init_params,) * 3,
                              opt_template=self.opt_state)
-        self.params, best = ck["params"]
+        self.params, best, anchor = ck["params"]
+        key = np.asarray(ck["key"])
+        self.halvings = int(key[2])
+        self.anchor = anchor if key[3] else None
         self.opt_state = ck["opt_state"]
         self.step_count, self.n_skipped = ck["step"], ck["n_skipped"]
         history = list(ck["history"])
         best_loss = float(history.pop()["selected_loss"])
-        self.best = (best, int(np.asarray(ck["key"])[0]), best_loss)
+        self.best = (best, int(key[0]), best_loss)
         self.history = history
 
     def run(self, steps: int, *, checkpoint_dir=None, resume: bool = False,
