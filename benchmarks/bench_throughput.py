@@ -21,6 +21,8 @@ Examples::
     python benchmarks/bench_throughput.py --sizes 256 --modes vmap,map --scatter
     python benchmarks/bench_throughput.py --sizes 4096 --solvers tsit5 --json out.json
     python benchmarks/bench_throughput.py --sizes 1,16,256 --solvers tsit5,default --peer
+    python benchmarks/bench_throughput.py --sizes 16,256 --solvers default \
+        --modes vmap,spread --cpu-devices all --peer --no-scipy
     python benchmarks/bench_throughput.py --sizes 1 --solvers tsit5,default \
         --count composite,decoupled,velocity --no-scipy
 
@@ -189,6 +191,8 @@ def build_batched(robot, maneuver, controller, solver_name, batch, *, mode="vmap
     make, kw = SOLVERS[solver_name]
     kw = dict(kw, solver=make(diffrax), n_save=n_save, max_steps=100_000)
     pid = kw.pop("_pid", None)
+    if mode == "spread":
+        return _build_spread(robot, maneuver, controller, kw, batch, t_final, pid)
     params, static = eqx.partition((robot, controller), eqx.is_array)
 
     def one(man, params):
@@ -226,6 +230,28 @@ def build_batched(robot, maneuver, controller, solver_name, batch, *, mode="vmap
         return jax.block_until_ready(compiled(man_in, params))
 
     return run, info
+
+
+def _build_spread(robot, maneuver, controller, kw, batch, t_final, pid):
+    """``jf.simulate_batch`` of B copies, spread over every device JAX sees (one per
+    core after ``jaxflex.configure()``); its first call compiles and runs, so the
+    compile time is the first call's wall time minus that of the timed run
+    (``first_call_wall``, subtracted in :func:`bench`)."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxflex as jf
+
+    mans = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), maneuver)
+
+    def run():
+        return jax.block_until_ready(
+            jf.simulate_batch(robot, mans, controller, t_final, **kw))
+
+    with Timer() as first, _patched_pid(pid):
+        run()
+    return run, dict(first_call_wall=first.wall, first_call_cpu=first.cpu,
+                     devices=len(jax.devices()))
 
 
 def time_run(run, repeats):
@@ -372,6 +398,9 @@ def bench(args) -> dict:
                 t, traj = time_run(run, reps)
                 steps = np.asarray(traj.num_steps)
                 status = np.asarray(traj.status)
+                if "first_call_wall" in info:  # mode spread: compile = first - run
+                    info = dict(info, compile_wall=info["first_call_wall"] - t.wall,
+                                compile_cpu=info["first_call_cpu"] - t.cpu)
                 rec = dict(solver=solver, batch=size, mode=mode, **info,
                            rejected_max=int(np.asarray(traj.num_rejected).max()),
                            run_wall=t.wall,
@@ -433,8 +462,14 @@ def main(argv=None):
                     help=f"comma-separated solver settings from {sorted(SOLVERS)} "
                          "(default tsit5,dopri5,fixed)")
     ap.add_argument("--modes", default="vmap",
-                    help="batching: vmap, map (lax.map, sequential), mapK (lax.map over "
-                         "vmapped groups of K); comma-separated (default vmap)")
+                    help="batching: vmap (one program, one device), map (lax.map, "
+                         "sequential), mapK (lax.map over vmapped groups of K), spread "
+                         "(jaxflex.simulate_batch over every device: see --cpu-devices); "
+                         "comma-separated (default vmap)")
+    ap.add_argument("--cpu-devices", default=None,
+                    help="call jaxflex.configure(cpu_devices=...) first ('all': one "
+                         "device per core, as the jaxflex command does; default: JAX's "
+                         "setting, one CPU device)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats for B <= 16 (3)")
     ap.add_argument("--big-repeats", type=int, default=1, help="timed repeats for B > 16 (1)")
     ap.add_argument("--no-scipy", dest="scipy", action="store_false",
@@ -465,7 +500,11 @@ def main(argv=None):
     args.solvers = [s for s in args.solvers.split(",") if s]
     args.modes = [s for s in args.modes.split(",") if s]
     args.count = [s for s in args.count.split(",") if s]
-    import jaxflex  # noqa: F401  (float64)
+    import jaxflex  # (float64)
+
+    if args.cpu_devices is not None:
+        count = args.cpu_devices if args.cpu_devices == "all" else int(args.cpu_devices)
+        jaxflex.configure(compilation_cache=args.cache, cpu_devices=count)
 
     out = bench(args)
     if args.json:
