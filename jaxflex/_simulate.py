@@ -214,18 +214,35 @@ def _simulate(
     state0 = (z0, zd0, jnp.zeros(p), jnp.zeros(()))
     t_s = controller.switch_time()
 
-    def vector_field(t, state, phase):
+    def vector_field(t, state, args):
+        phase, t_end = args
         z, zd, xs, _ = state
         zdd, u = closed_loop(controller, phase, t, z, zd, xs, robot, maneuver, prepared)
         y_r = reference(maneuver, t)[0]
-        dJ = jnp.zeros(()) if running_cost is None else running_cost(t, z, zd, u, y_r)
+        if running_cost is None:
+            dJ = jnp.zeros(())
+        else:
+            # The cost sees a stage on its phase's last time as the float just below
+            # it: the last step of the phase before a switch at t_s is charged from
+            # its own side of t_s by a cost that switches on at t_s (`t >= t_s`).
+            # The shift is one ulp and carries no derivative (nextafter has none).
+            below = jnp.nextafter(jax.lax.stop_gradient(t_end), -jnp.inf)
+            t_c = jnp.where(t >= t_end, t + jax.lax.stop_gradient(below - t), t)
+            dJ = running_cost(t_c, z, zd, u, y_r)
         return zd, zdd, z[:p] - y_r, jnp.asarray(dJ, dtype=jnp.float64)
 
     term = diffrax.ODETerm(vector_field)
     if dt is None:
-        # The reference's jerk jumps at t = tau: land a step exactly there.
+        # The reference's jerk jumps at t = tau, and a running cost may switch terms
+        # on at its breakpoints: land a step exactly on each (diffrax steps to just
+        # before a jump and on from just after it), so no step straddles one.
+        jumps = jnp.atleast_1d(jnp.asarray(maneuver.tau, dtype=jnp.float64))
+        breaks = getattr(running_cost, "breakpoints", None)
+        if breaks is not None:
+            breaks = jax.lax.stop_gradient(jnp.asarray(breaks, dtype=jnp.float64))
+            jumps = jnp.concatenate([jumps, jnp.atleast_1d(breaks)])
         step_control = diffrax.PIDController(
-            rtol=rtol, atol=atol, jump_ts=jnp.atleast_1d(maneuver.tau), norm=_state_norm
+            rtol=rtol, atol=atol, jump_ts=jumps, norm=_state_norm
         )
         dt0 = _DT0_ADAPTIVE
     else:
@@ -235,7 +252,7 @@ def _simulate(
         t0, t1, phase = bounds
         t1 = jnp.where(startable, t1, t0)
         sol = diffrax.diffeqsolve(
-            term, solver, t0, t1, dt0, state, args=phase,
+            term, solver, t0, t1, dt0, state, args=(phase, t1),
             saveat=diffrax.SaveAt(ts=jnp.clip(ts, t0, t1), t1=True),
             stepsize_controller=step_control, max_steps=max_steps, adjoint=adjoint,
             event=diffrax.Event(_diverged), throw=False,
@@ -450,7 +467,12 @@ def simulate(
         max_steps: step limit per phase.
         adjoint: a diffrax adjoint for gradients; default ``RecursiveCheckpointAdjoint``.
         running_cost: optional ``c(t, z, zd, u, y_ref) -> scalar`` integrated as an extra
-            state; its integral is ``Trajectory.cost``.
+            state; its integral is ``Trajectory.cost``. A cost that switches a term
+            on or off at given times lists them in a ``breakpoints`` attribute (an
+            array of times, s): the adaptive step control lands a step on each, as on
+            ``tau``, so that no step straddles one. On the last time of a phase (the
+            switch, ``t_final``) it is evaluated just below that time, so a term
+            switched on at ``t_s`` (``t >= t_s``) is charged from ``t_s`` on only.
         throw: raise :class:`SimulationError` if the solve fails (ignored inside a
             caller's ``jit``/``vmap``; use ``Trajectory.status`` there).
 

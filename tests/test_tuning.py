@@ -396,6 +396,48 @@ def test_limit_margin_backs_off_the_penalty_in_the_scored_window_only():
     assert float(tn.running_cost(w, robot, t_switch=6.0).margin_from) == 5.0
 
 
+def _window_integral(t_switch, t_from, t_final=OPTIONS.t_final, **terms):
+    """The forward loss of the paper design on the tiny problem with only ``terms``
+    weighted (the rest 0), scored from ``t_from``, run to ``t_final``."""
+    robot, maneuver, _ = tiny_problem()
+    w = dict(tracking=0.0, elastic=0.0, effort=0.0, terminal=0.0, limit=0.0)
+    w.update(terms)
+    weights = tn.LossWeights(**w, t_from=t_from)
+    params = tn.TunableParams.paper(robot, "composite", t_switch, T_BOUNDS)
+    options = OPTIONS if t_final == OPTIONS.t_final else \
+        tn.SimOptions(t_final=t_final, n_save=OPTIONS.n_save, rtol=OPTIONS.rtol,
+                      atol=OPTIONS.atol)
+    loss, _ = tn.closed_loop_loss(params, robot, maneuver, weights, "composite", options)
+    return float(loss)
+
+
+@pytest.mark.parametrize("term", ["effort", "tracking"])
+def test_a_window_that_starts_on_the_switch_charges_nothing_before_it(term):
+    """The paper's default: the scored window starts at the end of the reference, where
+    the switch is. The last step of the inverse phase ends on that time, and the cost
+    counts none of it: the integral is continuous in t_s there (the inverse
+    controller's input at tau is not charged to the window)."""
+    tau = float(tiny_problem()[1].tau)
+    on = _window_integral(tau, tau, **{term: 1.0})
+    for dt in (-1e-9, 1e-9):
+        np.testing.assert_allclose(on, _window_integral(tau + dt, tau, **{term: 1.0}),
+                                   rtol=1e-6)
+
+
+def test_a_window_inside_a_phase_matches_the_difference_of_two_runs():
+    """A window start strictly inside the stabilizer phase (a breakpoint of the cost,
+    stepped on, not over) gives the integral that two runs give with the window's start
+    as an end time instead: J[t_from, T] = J[0, T] - J[0, t_from]."""
+    t_from = 3.7
+    gated = _window_integral(T_SWITCH, t_from, effort=1.0, tracking=1.0)
+    whole = _window_integral(T_SWITCH, 0.0, effort=1.0, tracking=1.0)
+    head = _window_integral(T_SWITCH, 0.0, t_final=t_from, effort=1.0, tracking=1.0)
+    np.testing.assert_allclose(gated, whole - head, rtol=1e-8)
+    robot = tiny_problem()[0]
+    cost = tn.running_cost(tn.LossWeights(t_from=t_from), robot, t_switch=T_SWITCH)
+    np.testing.assert_array_equal(np.asarray(cost.breakpoints), [t_from, T_SWITCH])
+
+
 def test_normalized_weights_leave_out_exact_terms():
     w = tn.normalized_weights({"tracking": 1e-28, "elastic": 2.0, "effort": 4.0,
                                "terminal": 0.5}, u_limit=1.0, t_from=5.0)

@@ -325,6 +325,13 @@ class RunningCost(eqx.Module):
             _limit_penalty(u, w.u_limit, 0.0),
         ])
 
+    @property
+    def breakpoints(self) -> Float[Array, " 2"]:
+        """The times at which a term switches on (``t_from``, ``margin_from``), s:
+        :func:`jaxflex.simulate` lands a step on each, so that the integral of a
+        switched term has no step across its switch."""
+        return jnp.stack([self.weights.t_from, self.margin_from])
+
     def __call__(self, t, z, zd, u, y_ref):
         w = self.weights
         r = self.rates(t, z, zd, u, y_ref)
