@@ -464,6 +464,19 @@ def test_lambda_e_is_tuned_only_with_initial_errors(runs):
 
 
 @pytest.mark.slow
+def test_a_frozen_lambda_e_does_not_move(runs):
+    """A frozen group keeps its value bit for bit while the others move: its gradient
+    is set to 0, not left to the round-off that the optimizer's normalized steps
+    would scale up (same shapes as the runs: no new compile)."""
+    tuner = make_tuner()
+    tuner.frozen = ("lambda_e",)
+    start = tuner.params
+    tuner.step()
+    assert float(tuner.params.log_lambda_e) == float(start.log_lambda_e)
+    assert not np.array_equal(np.asarray(tuner.params.log_q), np.asarray(start.log_q))
+
+
+@pytest.mark.slow
 def test_batches_are_the_monte_carlo_samples():
     """Sample j >= 1 of the batch of step t is monte_carlo's sample t (B - 1) + j - 1."""
     robot, maneuver, _ = tiny_problem()

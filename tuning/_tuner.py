@@ -248,11 +248,23 @@ def _midpoint(a: TunableParams, b: TunableParams) -> TunableParams:
 
 
 def _freeze(params: TunableParams, frozen: tuple[str, ...]) -> TunableParams:
-    """``params`` with the groups in ``frozen`` cut from the gradient."""
+    """``params`` with the groups in ``frozen`` cut from the gradient (inside a
+    differentiated function; see :func:`_zero_frozen` for a gradient taken with
+    respect to ``params`` themselves)."""
     if "lambda_e" in frozen:
         params = eqx.tree_at(lambda p: p.log_lambda_e, params,
                              jax.lax.stop_gradient(params.log_lambda_e))
     return params
+
+
+def _zero_frozen(grads: TunableParams, frozen: tuple[str, ...]) -> TunableParams:
+    """``grads`` with the groups in ``frozen`` set to 0. On an exact-tracking batch the
+    gradient of ``log lambda_e`` is round-off, not 0, and the default optimizer, which
+    steps along the gradient's direction, would turn it into steps."""
+    if "lambda_e" in frozen:
+        grads = eqx.tree_at(lambda g: g.log_lambda_e, grads,
+                            jnp.zeros_like(grads.log_lambda_e))
+    return grads
 
 
 @eqx.filter_jit
@@ -626,8 +638,9 @@ class Tuner:
     def value_and_grad(self, params: TunableParams, batch: jf.Sample):
         """``(loss, terms, grad_params, aux)`` of the batch (one compiled gradient)."""
         (loss, aux), (g_params, g_weights) = batch_value_and_grad(
-            (_freeze(params, self.frozen), self.weights), batch, self.options
+            (params, self.weights), batch, self.options
         )
+        g_params = _zero_frozen(g_params, self.frozen)
         terms = terms_from_weight_gradient(self.weights, g_weights)
         terms["limit_excess"] = limit_excess(g_weights)
         return loss, terms, g_params, aux
