@@ -77,7 +77,7 @@ class LossWeights(eqx.Module):
     The raw defaults weigh every term by 1 in SI units (effort by 1e-3). They mix
     quantities of very different sizes: for the paper's composite design on the paper
     maneuver (20 s, ``t_s = 5`` s) the unweighted integrals over [5, 20] s are tracking
-    2.9e-3, elastic 8.6e-5, effort 1.7e-2 and terminal 6e-7. The tuner's default
+    2.9e-3, elastic 8.6e-5, effort 1.3e-2 and terminal 6e-7. The tuner's default
     objective is therefore :func:`normalized_weights`, not these.
 
     Attributes:
