@@ -71,6 +71,9 @@ def main(argv=None) -> int:
                     help="initial step of CMA-ES and random search, in log-gain units")
     ap.add_argument("--limit-margin", type=float, default=0.0,
                     help="the default objective's back-off from the limits (tune --limit-margin)")
+    ap.add_argument("--limits", choices=("untuned", "pooled"), default="untuned",
+                    help="the default objective's limits (tune --limits): each maneuver's own "
+                    "untuned peaks, or the largest over the batch")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam's step size")
     ap.add_argument("--backtrack", type=int, default=0,
                     help="Adam's halvings toward its last feasible iterate "
@@ -94,7 +97,8 @@ def main(argv=None) -> int:
                              backtrack=args.backtrack if name == "adam" else 0)
 
     c0, w0 = _clock()
-    tuner = tn.Tuner(robot, maneuver, config(), limit_margin=args.limit_margin)
+    tuner = tn.Tuner(robot, maneuver, config(), limit_margin=args.limit_margin,
+                     limits=True if args.limits == "untuned" else "pooled")
     c1, w1 = _clock()
     weights, eval_batch = tuner.weights, tuner.evaluation_batch()
     start = tuner.init_params

@@ -268,6 +268,8 @@ def test_bad_problem_is_refused():
         config(scatter="wide")
     with pytest.raises(ValueError, match="t_from"):
         tn.Tuner(robot, maneuver, config(), t_from=OPTIONS.t_final)
+    with pytest.raises(ValueError, match="limits = 'max'; expected True"):
+        tn.Tuner(robot, maneuver, config(), limits="max")
     params = tn.TunableParams.paper(robot, "composite", T_SWITCH, T_BOUNDS)
     with pytest.raises(ValueError, match="params were built for"):
         tn.closed_loop_loss(params, robot, maneuver, tn.LossWeights(), "velocity", OPTIONS)
@@ -360,6 +362,14 @@ def test_default_objective_scores_the_untuned_design_as_its_term_count():
     assert u_limit.shape == (BATCH_COMPOSITE, robot.m)
     assert np.all(u_limit == np.asarray(tuner.untuned["peak_u"]))
     assert np.all(u_limit[0] == np.asarray(tuner.weights.sample_limits(0).u_limit))
+    # Pooled, every sample is held to the largest untuned peak of each input: the same
+    # normalization, and the untuned design, within every sample's own peaks, pays 0.
+    pooled = tn.Tuner(robot, maneuver, config(), limits="pooled")
+    np.testing.assert_array_equal(np.asarray(pooled.weights.u_limit), u_limit.max(axis=0))
+    assert np.any(u_limit < u_limit.max(axis=0))  # the two limits differ on this batch
+    pooled_out = pooled.evaluate(pooled.init_params)
+    assert pooled_out["limit"] == 0.0
+    np.testing.assert_allclose(pooled_out["loss"], out["loss"], rtol=1e-12)
     # The check over the limits themselves is within FEASIBILITY_TOLERANCE (the stages'
     # overshoot at the switch); with a margin the penalty charges the untuned design
     # while the check, which ignores the margin, does not change.

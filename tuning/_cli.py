@@ -23,6 +23,11 @@ _PLOT_N_SAVE = 20001
 _MAX_N_SAVE = 100_000
 _MAX_STEPS = 10**6
 _MAX_BATCH = 4096
+#: --limits: the Tuner's ``limits`` argument and the objective's description in tuned.json.
+_LIMITS = {"untuned": True, "pooled": "pooled", "none": False}
+_LIMITS_TEXT = {"untuned": "the untuned design's own peak |u_k| on each maneuver",
+                "pooled": "the untuned design's largest peak |u_k| over the batch",
+                "none": "none"}
 _MAX_HOLDOUT = 10**6
 
 _OBJECTIVE_HELP = (
@@ -104,10 +109,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="save points of each simulation of the loss (final state, peaks)")
     parser.add_argument("--rtol", type=positive, default=1e-7,
                         help="relative tolerance of the ODE solver (atol = rtol / 100)")
-    parser.add_argument("--limits", choices=("untuned", "none"), default="untuned",
+    parser.add_argument("--limits", choices=("untuned", "pooled", "none"), default="untuned",
                         help="actuator limits of the penalty: the untuned design's own peak "
                         "|u_k| (per maneuver of the batch; with --resample the largest over "
-                        "the first batch), or none")
+                        "the first batch), pooled (every maneuver held to the largest "
+                        "untuned peak of each input over the batch), or none")
     parser.add_argument("--limit-margin", type=finite_float(0), default=0.0, metavar="M",
                         help="relative back-off of the penalty from the limits where the gains "
                         "act (from the switch, or --loss-from if earlier): it holds |u_k| to "
@@ -255,7 +261,7 @@ def run(args) -> int:
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
           f"the first batch: limits and normalization ...", flush=True)
     tuner = tuning.Tuner(robot, maneuver, config, t_from=t_from, limit_weight=args.limit_weight,
-                         limits=args.limits == "untuned", limit_margin=args.limit_margin)
+                         limits=_LIMITS[args.limits], limit_margin=args.limit_margin)
     untuned = tuner.untuned
     frozen_note = {
         g: "not tuned: every maneuver of the batch starts on its reference, where the "
@@ -308,8 +314,7 @@ def run(args) -> int:
             "weights": tuner.weights.as_dict(),
             "scored_terms": list(tuning.active_terms(tuner.weights)),
             "untuned_terms_unweighted": None if untuned is None else untuned["terms"],
-            "limits": "the untuned design's own peak |u_k|" if args.limits == "untuned"
-            else "none",
+            "limits": _LIMITS_TEXT[args.limits],
             "description": _OBJECTIVE_HELP,
         },
         not_tuned=frozen_note,

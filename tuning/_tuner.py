@@ -36,7 +36,10 @@ they are per sample: each maneuver of the batch holds the tuned design to the un
 design's peaks on THAT maneuver (a (B, m) ``LossWeights.u_limit``), which is the
 maneuver-by-maneuver version of "no peak above the untuned design's". A resampled
 batch cannot know the untuned peaks of the maneuvers it has not drawn yet: its limits
-are the largest untuned peaks over the first batch.
+are the largest untuned peaks over the first batch. ``limits="pooled"`` gives a fixed
+batch the same pooled limits: every maneuver may reach, on each input, the largest
+untuned peak of the batch, which holds the batch's worst case (the upper tail of the
+peaks) rather than each maneuver's own peak.
 
 Note on parameter uncertainty: jaxflex's controllers are computed from the robot
 being simulated, so a perturbed sample perturbs the plant and the controller's model
@@ -442,8 +445,11 @@ class Tuner:
             the reference, ``maneuver.tau``). Only with ``weights=None``.
         limit_weight: weight of the default objective's limit penalty, 1/s. Only with
             ``weights=None``.
-        limits: whether the default objective holds the inputs to the untuned
-            design's peaks (else no limit). Only with ``weights=None``.
+        limits: how the default objective holds the inputs to the untuned design's
+            peaks: ``True`` (each maneuver of a fixed batch to its own peaks; a
+            resampled batch to the largest over the first batch), ``"pooled"`` (every
+            maneuver to the largest untuned peak of each input over the batch) or
+            ``False`` (no limit). Only with ``weights=None``.
         limit_margin: the default objective's back-off from the limits
             (``LossWeights.limit_margin``; default 0). Only with ``weights=None``.
         line_search: whether ``optimizer`` is a line-search method whose ``update``
@@ -459,7 +465,7 @@ class Tuner:
                  *, weights: LossWeights | None = None,
                  optimizer: optax.GradientTransformation | None = None, init=None,
                  t_from: float | None = None, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                 limits: bool = True, limit_margin: float = 0.0,
+                 limits: bool | str = True, limit_margin: float = 0.0,
                  line_search: bool | None = None):
         if not isinstance(robot, jf.Robot):
             raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
@@ -556,17 +562,21 @@ class Tuner:
                           first_index=step * (b - 1), scatter=self.config.scatter)
 
     def default_weights(self, *, t_from: float, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                        limits: bool = True, limit_margin: float = 0.0) -> LossWeights:
+                        limits: bool | str = True, limit_margin: float = 0.0) -> LossWeights:
         """The default objective (:func:`tuning.normalized_weights`) of this problem.
 
         It simulates the untuned design (``init``) on every sample of
         :meth:`evaluation_batch`: its peak inputs (:func:`tuning.peak_inputs`) give the
-        limits (per sample on a fixed batch, else the largest over the samples: module
-        docstring), and its terms over ``[t_from, t_final]`` the normalization. The
-        untuned design's loss on that batch is then the number of scored terms (its
-        limit term is 0 without a margin). Stored in ``self.untuned``.
+        limits (per sample on a fixed batch, else, or with ``limits="pooled"``, the
+        largest over the samples: module docstring), and its terms over
+        ``[t_from, t_final]`` the normalization. The untuned design's loss on that
+        batch is then the number of scored terms (its limit term is 0 without a
+        margin). Stored in ``self.untuned``.
         With ``limits=False`` there is no limit (and no peak to measure).
         """
+        if limits not in (True, False, "pooled"):
+            raise ValueError(f"limits = {limits!r}; expected True (per sample), \"pooled\" "
+                             "or False (none)")
         batch = self.evaluation_batch()
         opts = self.options
         peaks = [np.full(self.robot.m, np.inf)]
@@ -577,7 +587,7 @@ class Tuner:
                                rtol=opts.rtol, atol=opts.atol, max_steps=opts.max_steps)
             peaks.append(p)
         peaks = np.stack(peaks[1:] or peaks)
-        per_sample = self.deterministic and self.config.batch_size > 1 and limits
+        per_sample = self.deterministic and self.config.batch_size > 1 and limits is True
         u_limit = peaks if per_sample else np.max(peaks, axis=0)
         if limits and not np.all(np.isfinite(u_limit)):
             raise ValueError("the untuned design fails to simulate on the evaluation batch; "
