@@ -389,32 +389,30 @@ def _check_solver(name, solver):
 def phase_solvers(controller, solver=None) -> tuple:
     """The solver of each phase of ``controller``'s run: a tuple, one per phase.
 
-    ``solver`` ``None`` (the default) is ``diffrax.Tsit5()``, explicit, in every phase.
-    ``"per_phase"`` chooses by phase: Tsit5 everywhere, except after the switch to
-    the composite LQR (the paper's ``"composite"`` stabilizer), whose fast damped modes
-    bound an explicit step long after they have decayed: there :class:`StiffSwitch`
-    takes explicit steps while they are stable and implicit ones beyond
-    (jaxflex/_solvers.py). It takes about half the right-hand-side work of Tsit5 on the
-    paper maneuver at the same accuracy, with gradients checked against finite
+    ``solver`` ``None`` (the default, also spelled ``"per_phase"``) chooses by phase:
+    ``diffrax.Tsit5()``, explicit, everywhere, except after the switch to the composite
+    LQR (the paper's ``"composite"`` stabilizer), whose fast damped modes bound an
+    explicit step long after they have decayed: there :class:`StiffSwitch` takes
+    explicit steps while they are stable and implicit ones beyond
+    (jaxflex/_solvers.py). It takes less than half the right-hand-side work of Tsit5
+    on the paper maneuver at the same accuracy, with gradients checked against finite
     differences and, under ``vmap``, steps of a sample that do not depend on its
-    batch. It is not the default because its programs compile for about four times as
-    long as Tsit5's (benchmarks/README.md): a few runs, a test suite or a first
-    notebook run pay more in compiling than they save in stepping, while the
-    explorer, which re-runs one compiled program many times, uses it. The decoupled
-    and velocity stabilizers keep the inverse controller on and their lightly damped
-    modes set the step for accuracy: they keep Tsit5.
+    batch. Its programs compile for longer than Tsit5's (benchmarks/README.md), which
+    the persistent compilation cache (:func:`jaxflex.configure`) pays once per
+    machine. The decoupled and velocity stabilizers keep the inverse controller on
+    and their lightly damped modes set the step for accuracy: they keep Tsit5, as
+    does every single-phase law.
 
-    One diffrax solver is used for every phase; a pair ``(before, after)`` gives each
-    phase of a switched law its own (a single-phase law uses ``before``).
+    One diffrax solver (e.g. ``diffrax.Tsit5()``) overrides the choice in every
+    phase; a pair ``(before, after)`` gives each phase of a switched law its own (a
+    single-phase law uses ``before``).
 
     Raises:
         ValueError: ``solver`` is neither ``None``, ``"per_phase"``, a diffrax solver
             nor a pair of them.
     """
     two_phase = controller.switch_time() is not None
-    if solver is None:
-        return (diffrax.Tsit5(),)
-    if isinstance(solver, str) and solver == "per_phase":
+    if solver is None or (isinstance(solver, str) and solver == "per_phase"):
         inner = controller.inner if isinstance(controller, Prepared) else controller
         if two_phase and getattr(inner, "stabilizer", None) == "composite":
             return diffrax.Tsit5(), StiffSwitch()
@@ -458,10 +456,9 @@ def simulate(
         t_final: end time, s.
         n_save: number of equally spaced save times in ``[0, t_final]``.
         ts: explicit save times (overrides ``n_save``), non-decreasing, in ``[0, t_final]``.
-        solver: ``None`` (default: ``diffrax.Tsit5()``), ``"per_phase"`` (an
-            explicit and a stiff solver by phase, :func:`phase_solvers`), a diffrax
-            solver for every phase, or a pair ``(before, after)`` of them, one per
-            phase of a switched law.
+        solver: ``None`` (default, or ``"per_phase"``: an explicit and a stiff solver
+            chosen by phase, :func:`phase_solvers`), a diffrax solver for every phase,
+            or a pair ``(before, after)`` of them, one per phase of a switched law.
         rtol, atol: tolerances of the adaptive step-size controller.
         dt: a fixed step, s (uses ``diffrax.ConstantStepSize``; ``rtol``/``atol`` unused).
         max_steps: step limit per phase.

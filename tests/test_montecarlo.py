@@ -23,6 +23,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -43,8 +44,13 @@ from jaxflex.cli import main as cli_main
 HERE = Path(__file__).resolve().parent
 
 # One configuration for every run (each distinct configuration compiles separately).
+# Tsit5 in both phases, explicitly: this module checks the runner (chunks, devices,
+# re-runs, failures), and an explicit solver compiles its four programs in a
+# fraction of the per-phase default's time. The default under monte_carlo runs in
+# tests/test_cli_end_to_end.py and notebook 03; tests/test_solvers.py checks that a
+# StiffSwitch sample's steps do not depend on its batch.
 N, SEED, T_FINAL = 40, 1, 0.5
-KW = dict(n_save=11, rtol=1e-6, atol=1e-9, max_steps=1000)
+KW = dict(n_save=11, rtol=1e-6, atol=1e-9, max_steps=1000, solver=diffrax.Tsit5())
 STABILIZER, T_SWITCH = "composite", 0.25
 TOL = dict(rtol=1e-9, atol=1e-12)  # same samples computed in differently shaped batches
 # Step budget inside a chunk (per phase) of this process's runs: the good samples take

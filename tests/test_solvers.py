@@ -90,12 +90,13 @@ def test_phase_solvers_default_and_override():
     robot = jf.Robot.paper()
     composite = jf.paper_controller(robot, "composite")
     decoupled = jf.paper_controller(robot, "decoupled")
-    assert [type(s) for s in phase_solvers(composite)] == [diffrax.Tsit5]  # the default
-    solvers = phase_solvers(composite, "per_phase")
-    assert isinstance(solvers[0], diffrax.Tsit5) and isinstance(solvers[1], StiffSwitch)
-    assert [type(s) for s in phase_solvers(decoupled, "per_phase")] == [diffrax.Tsit5]
-    assert [type(s) for s in phase_solvers(jf.paper_controller(robot, "none"),
-                                           "per_phase")] == [diffrax.Tsit5]
+    for default in (None, "per_phase"):  # the automatic choice, under either name
+        solvers = phase_solvers(composite, default)
+        assert isinstance(solvers[0], diffrax.Tsit5) and isinstance(solvers[1], StiffSwitch)
+        assert [type(s) for s in phase_solvers(decoupled, default)] == [diffrax.Tsit5]
+        assert [type(s) for s in phase_solvers(jf.paper_controller(robot, "none"),
+                                               default)] == [diffrax.Tsit5]
+    assert [type(s) for s in phase_solvers(composite, diffrax.Tsit5())] == [diffrax.Tsit5]
     pair = (diffrax.Dopri5(), diffrax.Kvaerno5())
     assert phase_solvers(composite, pair) == pair
     assert phase_solvers(composite, diffrax.Dopri5()) == (diffrax.Dopri5(),)

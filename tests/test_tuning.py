@@ -228,6 +228,7 @@ def test_backtracking_under_a_soft_penalty_is_refused():
     (dict(batch_size=0), "empty batch"),
     (dict(learning_rate=-1.0), "learning_rate"),
     (dict(checkpoint_every=0), "checkpoint_every"),
+    (dict(switch_lr_scale=-0.1), "switch_lr_scale = -0.1; expected >= 0"),
 ])
 def test_bad_config_is_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -483,6 +484,17 @@ def test_a_frozen_lambda_e_does_not_move(runs):
     start = tuner.params
     tuner.step()
     assert float(tuner.params.log_lambda_e) == float(start.log_lambda_e)
+    assert not np.array_equal(np.asarray(tuner.params.log_q), np.asarray(start.log_q))
+
+
+@pytest.mark.slow
+def test_a_zero_switch_scale_keeps_t_s(runs):
+    """``switch_lr_scale = 0`` tunes the gains alone: ``t_s`` keeps its value bit for
+    bit (same shapes as the runs: no new compile)."""
+    tuner = make_tuner(switch_lr_scale=0.0)
+    start = tuner.params
+    tuner.step()
+    assert float(tuner.params.switch_logit) == float(start.switch_logit)
     assert not np.array_equal(np.asarray(tuner.params.log_q), np.asarray(start.log_q))
 
 

@@ -103,6 +103,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--lr", type=positive, default=0.05,
                         metavar="RATE", help="Adam step size, in log-gain units (0.05 = about "
                         "5%% per step)")
+    parser.add_argument("--switch-lr-scale", type=finite_float(0), default=0.1, metavar="F",
+                        help="factor on Adam's steps of the switching time (0.1: about 0.1 "
+                        "of a gain's relative step; 0: t_s stays at --t-switch)")
     parser.add_argument("--checkpoint-every", type=int_in_range(1, _MAX_STEPS), default=10,
                         metavar="K", help="write a checkpoint every K steps (and at the end)")
     parser.add_argument("--n-save", type=int_in_range(2, _MAX_N_SAVE), default=101, metavar="N",
@@ -254,7 +257,7 @@ def run(args) -> int:
     config = tuning.TuneConfig(
         stabilizer=args.stabilizer, options=options, t_switch=args.t_switch,
         batch_size=args.batch, resample=args.resample, seed=args.seed,
-        learning_rate=args.lr,
+        learning_rate=args.lr, switch_lr_scale=args.switch_lr_scale,
         checkpoint_every=args.checkpoint_every, backtrack=args.backtrack,
         optimizer_name=args.optimizer,
     )

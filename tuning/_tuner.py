@@ -190,12 +190,13 @@ batch_value = eqx.filter_jit(batch_loss)
 
 def scale_by_group(scales: dict[str, float]) -> optax.GradientTransformation:
     """An optax transformation that multiplies the updates of some fields of
-    :class:`TunableParams` (e.g. ``{"switch_logit": 0.1}``) by fixed factors."""
+    :class:`TunableParams` (e.g. ``{"switch_logit": 0.1}``) by fixed factors (0 holds
+    a field at its value)."""
     for name, factor in scales.items():
         if name not in TunableParams.__dataclass_fields__ or name in ("stabilizer", "t_bounds"):
             raise ValueError(f"scale_by_group: {name!r} is not a parameter field")
-        if not (np.isfinite(factor) and factor > 0):
-            raise ValueError(f"scale_by_group: factor of {name!r} = {factor!r}; expected > 0")
+        if not (np.isfinite(factor) and factor >= 0):
+            raise ValueError(f"scale_by_group: factor of {name!r} = {factor!r}; expected >= 0")
 
     def init(params):
         return optax.EmptyState()
@@ -313,7 +314,8 @@ class TuneConfig:
         learning_rate: Adam's step size (used when no optimizer is given), in units of
             the log-gains (0.05 = about 5% per step).
         switch_lr_scale: factor on the steps of the switching time's logit in the
-            default optimizer (:func:`default_optimizer`). Default 0.1.
+            default optimizer (:func:`default_optimizer`). Default 0.1; 0 keeps
+            ``t_s`` at ``t_switch`` (the gains alone are tuned).
         checkpoint_every: write a checkpoint every this many steps (and at the end).
         backtrack: ``K >= 0``, the halvings toward the last feasible iterate that a step
             landing outside the limits gets before the penalty's gradient takes over
@@ -351,8 +353,9 @@ class TuneConfig:
             )
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate = {self.learning_rate!r}; expected > 0")
-        if not (np.isfinite(self.switch_lr_scale) and self.switch_lr_scale > 0):
-            raise ValueError(f"switch_lr_scale = {self.switch_lr_scale!r}; expected > 0")
+        if not (np.isfinite(self.switch_lr_scale) and self.switch_lr_scale >= 0):
+            raise ValueError(f"switch_lr_scale = {self.switch_lr_scale!r}; expected >= 0 "
+                             "(0 keeps t_s at t_switch)")
         if not isinstance(self.checkpoint_every, (int, np.integer)) or self.checkpoint_every < 1:
             raise ValueError(
                 f"checkpoint_every = {self.checkpoint_every!r}; expected an integer >= 1"

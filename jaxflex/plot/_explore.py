@@ -64,9 +64,9 @@ from .._simulate import Status, Trajectory, simulate, status_message
 
 #: The stabilizers the explorer offers (the paper's switched designs).
 EXPLORER_STABILIZERS = ("composite", "decoupled", "velocity")
-#: The explorer's solver: by phase (``jaxflex.simulate``'s ``"per_phase"``: a stiff
-#: solver after the composite LQR's switch), since it runs forward only, one maneuver at
-#: a time, and a redraw should not wait for the explicit solver's stability-bound steps.
+#: The explorer's solver: by phase (``jaxflex.simulate``'s default, ``"per_phase"``: a
+#: stiff solver after the composite LQR's switch), named here so that a redraw never
+#: waits for the explicit solver's stability-bound steps whatever the default becomes.
 SOLVER = "per_phase"
 
 _DEG = 180.0 / math.pi
