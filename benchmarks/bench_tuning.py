@@ -10,7 +10,8 @@ limits), 20 s horizon, rtol 1e-7. Two variants:
   Monte Carlo samples of ``jaxflex.Scatter()``), the same batch for every method.
 
 Every method minimizes the same loss in the same unconstrained parameters (log-gains,
-logit of t_s) and gets the same budget, counted in forward-simulation equivalents:
+logit of t_s; with ``--hold-switch`` t_s stays at 5 s in every method) and gets the
+same budget, counted in forward-simulation equivalents:
 one loss evaluation is 1; one value-and-gradient is its CPU time divided by a forward
 evaluation's, measured in this run, interleaved (``cost_ratio``).
 
@@ -75,6 +76,9 @@ def main(argv=None) -> int:
                     help="the default objective's limits (tune --limits): each maneuver's own "
                     "untuned peaks, or the largest over the batch")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam's step size")
+    ap.add_argument("--hold-switch", action="store_true",
+                    help="hold t_s at 5 s in every method (tune --switch-lr-scale 0): the "
+                    "gains and lambda_e alone are searched")
     ap.add_argument("--backtrack", type=int, default=0,
                     help="Adam's halvings toward its last feasible iterate "
                     "(tuning.TuneConfig.backtrack; 0: the penalty alone)")
@@ -94,6 +98,7 @@ def main(argv=None) -> int:
         return tn.TuneConfig(stabilizer=args.stabilizer, options=options, t_switch=5.0,
                              batch_size=batch, resample=False, seed=args.seed,
                              learning_rate=args.lr, optimizer_name=name,
+                             switch_lr_scale=0.0 if args.hold_switch else 0.1,
                              backtrack=args.backtrack if name == "adam" else 0)
 
     c0, w0 = _clock()
@@ -158,6 +163,8 @@ def main(argv=None) -> int:
     methods = args.methods.split(",")
     out = {"problem": args.problem, "batch": batch, "stabilizer": args.stabilizer,
            "steps": args.steps, "t_final": args.t_final, "cost_ratio": ratio,
+           "limits": args.limits, "limit_margin": args.limit_margin,
+           "hold_switch": args.hold_switch, "backtrack": args.backtrack,
            "forward_cpu_s": t_fwd, "value_and_grad_cpu_s": t_vg,
            "value_and_grad_wall_s": float(np.median(vg_wall)),
            "budget_forward_equivalents": budget, "untuned_loss": untuned, "sigma": args.sigma,
@@ -217,8 +224,10 @@ def main(argv=None) -> int:
             dynamic, static = eqx.partition(start, eqx.is_inexact_array)
             leaves, treedef = jax.tree.flatten(dynamic)
             sizes = [int(np.size(x)) for x in leaves]
-            frozen = np.concatenate([np.full(n, name == "log_lambda_e" and bool(tuner.frozen))
-                                     for n, name in zip(sizes, _leaf_names(start))])
+            frozen = np.concatenate([
+                np.full(n, (name == "log_lambda_e" and bool(tuner.frozen))
+                        or (name == "switch_logit" and args.hold_switch))
+                for n, name in zip(sizes, _leaf_names(start))])
             x0 = np.concatenate([np.ravel(np.asarray(x)) for x in leaves])
 
             def unflatten(x):
@@ -257,7 +266,14 @@ def main(argv=None) -> int:
             a = _clock()
             # An infeasible improvement is a failed step of the (1+1)-ES.
             f = Feasible(budget, rejects=True)
-            rs = tn.random_search(f, start, budget, sigma=args.sigma, seed=args.seed)
+            if args.hold_switch:
+                import equinox as eqx
+
+                def search_fn(p, f=f):
+                    return f(eqx.tree_at(lambda q: q.switch_logit, p, start.switch_logit))
+            else:
+                search_fn = f
+            rs = tn.random_search(search_fn, start, budget, sigma=args.sigma, seed=args.seed)
             b = _clock()
             out["methods"]["random"] = {"loss": f.best, "evaluations": f.n,
                                         "cpu_s": b[0] - a[0], "wall_s": b[1] - a[1],
