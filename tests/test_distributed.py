@@ -41,6 +41,7 @@ _WORKER = textwrap.dedent(
     else:  # one process, two CPU devices
         jax.config.update("jax_num_cpu_devices", 2)
 
+    import diffrax
     import numpy as np
     import jaxflex as jf
     from jaxflex._montecarlo import monte_carlo
@@ -52,9 +53,11 @@ _WORKER = textwrap.dedent(
     maneuver = jf.Maneuver(np.array([0.5, -0.5, 60 * deg, 45 * deg]),
                            np.array([0.0, 0.0, 90 * deg, 90 * deg]), tau=0.25)
     controller = jf.paper_controller(robot, "composite", t_switch=0.25)
+    # Tsit5 in both phases: the test is about the processes, and an explicit solver
+    # compiles in a fraction of the per-phase default's time.
     r = monte_carlo(robot, controller, 7, maneuver=maneuver, seed=3, t_final=0.5, chunk=4,
                     progress=False, batch_max_steps={budget}, n_save=6, rtol=1e-6,
-                    atol=1e-9, max_steps=2000)
+                    atol=1e-9, max_steps=2000, solver=diffrax.Tsit5())
     leaves = jax.tree.leaves((r.samples, r.metrics))
     arrays = {{f"leaf{{i}}": np.asarray(x) for i, x in enumerate(leaves)}}
     arrays.update(status=r.status, num_steps=r.num_steps, tips=r.tip_deflection, ts=r.ts,

@@ -287,10 +287,10 @@ def test_export_round_trips_through_load_tuned(explorer, tmp_path):
 
 
 def test_export_runs_in_jaxflex_montecarlo(tmp_path, monkeypatch):
-    """The paper robot's export, read by ``jaxflex montecarlo --gains`` (with the
-    options of tests/test_cli_tune.py's run, whose compiled program it shares through
-    the persistent cache). The explorer is built without its first run: the export
-    needs the settings only."""
+    """The paper robot's export, read by ``jaxflex montecarlo --gains``. The run takes
+    Tsit5 in both phases (``--solver tsit5``), whose program compiles in a fraction of
+    the per-phase default's time: the test is about the file. The explorer is built
+    without its first run: the export needs the settings only."""
     from jaxflex.cli import main
     from jaxflex.plot._explore import Explorer
 
@@ -303,10 +303,12 @@ def test_export_runs_in_jaxflex_montecarlo(tmp_path, monkeypatch):
     assert path is not None, ex.message.value
     out = tmp_path / "mc"
     assert main(["montecarlo", "--gains", path, "--n", "2", "--chunk", "2", "--t-final", "6",
-                 "--n-save", "11", "--no-progress", "--no-plots", "--out", str(out)]) == 0
+                 "--n-save", "11", "--solver", "tsit5", "--no-progress", "--no-plots",
+                 "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == 2 and summary["options"]["t_switch"] == pytest.approx(3.0)
     assert summary["options"]["stabilizer"] == "composite"
+    assert summary["options"]["solver"] == "tsit5"
 
 
 def test_animate_shows_an_inline_animation(explorer):

@@ -8,6 +8,7 @@ sizes and options, so the compiled gradient is shared with the gradient checks.
 import json
 import logging
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -504,7 +505,8 @@ def test_batches_are_the_monte_carlo_samples():
     robot, maneuver, _ = tiny_problem()
     ctrl = jf.paper_controller(robot, "composite", 0.1)  # the draw is checked, not the run
     mc = jf.monte_carlo(robot, ctrl, 6, maneuver=maneuver, seed=9, t_final=0.2, chunk=6,
-                        distribution=SCATTER, progress=False, save_tips=False, n_save=2)
+                        distribution=SCATTER, progress=False, save_tips=False, n_save=2,
+                        solver=diffrax.Tsit5())  # the quickest program to compile
     tuner = make_tuner(seed=9, batch_size=3, resample=True)
     for step in (0, 1, 2):
         batch = tuner.batch(step)

@@ -30,6 +30,16 @@ MAX_N_SAVE = 1_000_000  # jaxflex._montecarlo.MAX_N_SAVE
 MAX_CHUNK = 65_536  # samples per compiled batch
 MAX_T = 1e6  # s, simulated time
 MAX_STEPS = 100_000_000  # solver steps per phase
+
+
+def _tsit5():
+    import diffrax  # imported when a run starts, not for --help
+
+    return diffrax.Tsit5()
+
+
+#: --solver: the ``solver=`` of jaxflex.simulate (None: its choice per phase).
+_SOLVERS = {"per-phase": lambda: None, "tsit5": _tsit5}
 MAX_PROCESSES = 65_536  # processes of one jax.distributed run
 
 
@@ -71,6 +81,11 @@ def add_parser(subparsers):
                         help="absolute tolerance of the adaptive solver (default: 1e-9)")
     parser.add_argument("--max-steps", type=int_in_range(1, MAX_STEPS), default=100_000,
                         help="solver step limit per phase of a sample (default: 100000)")
+    parser.add_argument("--solver", choices=("per-phase", "tsit5"), default="per-phase",
+                        help="per-phase: jaxflex.simulate's choice (Tsit5, then StiffSwitch "
+                             "after the composite switch); tsit5: Tsit5 in both phases, "
+                             "whose programs compile in a fraction of the time (default: "
+                             "per-phase)")
     parser.add_argument("--batch-max-steps", type=int_in_range(1, MAX_STEPS), default=None,
                         help="step budget per phase of a sample inside a batch; a sample "
                              "that exhausts it is finished alone afterwards with "
@@ -159,7 +174,7 @@ def run(args) -> int:
         robot, controller, args.n, seed=args.seed, t_final=args.t_final, chunk=args.chunk,
         progress=not args.no_progress and not args.process_id, n_save=args.n_save,
         rtol=args.rtol, atol=args.atol, max_steps=args.max_steps,
-        batch_max_steps=args.batch_max_steps,
+        batch_max_steps=args.batch_max_steps, solver=_SOLVERS[args.solver](),
     )
     if out is None:  # a process other than 0: every process holds the same results
         print(f"process {args.process_id} of {args.num_processes}: done; process 0 writes "
@@ -173,6 +188,7 @@ def run(args) -> int:
         "seed": args.seed, "chunk": args.chunk, "t_final": args.t_final,
         "n_save": args.n_save, "rtol": args.rtol, "atol": args.atol,
         "max_steps": args.max_steps, "batch_max_steps": summary["timing"]["batch_max_steps"],
+        "solver": args.solver,
         "num_processes": args.num_processes or 1, "coordinator": args.coordinator,
         "robot": robot.label, "command": "jaxflex " + " ".join(sys.argv[1:]),
     }
