@@ -5,6 +5,7 @@ The runs use tests/test_gradients.py's problem (one link, one mode, 5 s) with th
 sizes and options, so the compiled gradient is shared with the gradient checks.
 """
 
+import dataclasses
 import json
 import logging
 
@@ -277,6 +278,8 @@ def test_bad_problem_is_refused():
         tn.closed_loop_loss(params, robot, maneuver, tn.LossWeights(), "velocity", OPTIONS)
     with pytest.raises(ValueError, match="adjoint"):
         tn.SimOptions(adjoint="backsolve")
+    with pytest.raises(ValueError, match="solver = 'kvaerno5'; expected one of"):
+        tn.SimOptions(solver="kvaerno5")
 
 
 def test_random_search_improves_a_quadratic():
@@ -497,6 +500,22 @@ def test_a_zero_switch_scale_keeps_t_s(runs):
     tuner.step()
     assert float(tuner.params.switch_logit) == float(start.switch_logit)
     assert not np.array_equal(np.asarray(tuner.params.log_q), np.asarray(start.log_q))
+
+
+@pytest.mark.slow
+def test_the_loss_on_the_per_phase_solver_matches_tsit5():
+    """``SimOptions(solver="per_phase")`` runs the loss on jaxflex.simulate's own choice
+    (StiffSwitch after the composite switch: other steps) and gives the same loss to
+    the tolerance of the two solves."""
+    robot, maneuver, weights = tiny_problem()
+    controller = tn.TunableParams.paper(robot, "composite", T_SWITCH, T_BOUNDS).to_controller(
+        robot)
+    per_phase = dataclasses.replace(OPTIONS, solver="per_phase")
+    traj_e, loss_e, _ = tn.simulate_with_loss(controller, robot, maneuver, weights, OPTIONS)
+    traj_s, loss_s, _ = tn.simulate_with_loss(controller, robot, maneuver, weights, per_phase)
+    assert int(traj_e.status) == int(traj_s.status) == 0
+    assert int(traj_s.num_steps) != int(traj_e.num_steps)
+    np.testing.assert_allclose(float(loss_s), float(loss_e), rtol=1e-6)
 
 
 @pytest.mark.slow

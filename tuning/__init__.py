@@ -22,6 +22,7 @@ from ._loss import ADJOINTS as ADJOINTS
 from ._loss import DEFAULT_LIMIT_WEIGHT as DEFAULT_LIMIT_WEIGHT
 from ._loss import FEASIBILITY_TOLERANCE as FEASIBILITY_TOLERANCE
 from ._loss import LIMIT_TOLERANCE as LIMIT_TOLERANCE
+from ._loss import LOSS_SOLVERS as LOSS_SOLVERS
 from ._loss import TERMS as TERMS
 from ._loss import LossWeights as LossWeights
 from ._loss import RunningCost as RunningCost

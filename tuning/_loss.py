@@ -381,6 +381,9 @@ class SimOptions:
         max_steps: step limit per phase.
         adjoint: one of :data:`ADJOINTS`.
         checkpoints: checkpoints of the recursive adjoint (``None``: diffrax's default).
+        solver: one of :data:`LOSS_SOLVERS`: ``"tsit5"`` (default) in both phases, or
+            ``"per_phase"``, :func:`jaxflex.simulate`'s own choice (StiffSwitch after
+            the composite switch), whose gradient programs compile for far longer.
     """
 
     t_final: float = 20.0
@@ -390,6 +393,7 @@ class SimOptions:
     max_steps: int = 100_000
     adjoint: str = "recursive"
     checkpoints: int | None = None
+    solver: str = "tsit5"
 
     def __post_init__(self):
         if not (isinstance(self.t_final, (int, float)) and np.isfinite(self.t_final)
@@ -409,20 +413,26 @@ class SimOptions:
             not isinstance(self.checkpoints, (int, np.integer)) or self.checkpoints < 1
         ):
             raise ValueError(f"checkpoints = {self.checkpoints!r}; expected None or an int >= 1")
+        if self.solver not in LOSS_SOLVERS:
+            raise ValueError(f"solver = {self.solver!r}; expected one of {LOSS_SOLVERS}")
 
 
-#: The solver of every simulation of the loss (see :func:`simulate_with_loss`).
+#: The solver of every simulation of the loss by default (see :func:`simulate_with_loss`).
 _SOLVER = diffrax.Tsit5()
+#: ``SimOptions.solver``: the ``solver=`` of :func:`jaxflex.simulate` each name stands for.
+_LOSS_SOLVERS = {"tsit5": _SOLVER, "per_phase": "per_phase"}
+LOSS_SOLVERS = tuple(_LOSS_SOLVERS)
 
 
 def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions):
     """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad)."""
     cost = running_cost(weights, robot, controller.switch_time())
-    # Tsit5 in both phases: a reverse pass through jaxflex.StiffSwitch's implicit
-    # stages compiles for far longer than the explicit solve's, and the tuner's
-    # figures and gradient checks are those of the explicit solve.
+    # Tsit5 in both phases by default: a reverse pass through jaxflex.StiffSwitch's
+    # implicit stages compiles for far longer than the explicit solve's, and the
+    # tuner's figures and gradient checks are those of the explicit solve.
     traj = jf.simulate(
-        robot, maneuver, controller, options.t_final, n_save=options.n_save, solver=_SOLVER,
+        robot, maneuver, controller, options.t_final, n_save=options.n_save,
+        solver=_LOSS_SOLVERS[options.solver],
         rtol=options.rtol, atol=options.atol, max_steps=options.max_steps,
         adjoint=make_adjoint(options.adjoint, options.checkpoints), running_cost=cost,
         throw=False,
