@@ -30,6 +30,7 @@ MAX_N_SAVE = 1_000_000  # jaxflex._montecarlo.MAX_N_SAVE
 MAX_CHUNK = 65_536  # samples per compiled batch
 MAX_T = 1e6  # s, simulated time
 MAX_STEPS = 100_000_000  # solver steps per phase
+MAX_PROCESSES = 65_536  # processes of one jax.distributed run
 
 
 def _tsit5():
@@ -40,7 +41,6 @@ def _tsit5():
 
 #: --solver: the ``solver=`` of jaxflex.simulate (None: its choice per phase).
 _SOLVERS = {"per-phase": lambda: None, "tsit5": _tsit5}
-MAX_PROCESSES = 65_536  # processes of one jax.distributed run
 
 
 def add_parser(subparsers):

@@ -66,7 +66,7 @@ from .._simulate import Status, Trajectory, simulate, status_message
 EXPLORER_STABILIZERS = ("composite", "decoupled", "velocity")
 #: The explorer's solver: by phase (``jaxflex.simulate``'s default, ``"per_phase"``: a
 #: stiff solver after the composite LQR's switch), named here so that a redraw never
-#: waits for the explicit solver's stability-bound steps whatever the default becomes.
+#: waits for the explicit solver's stability-bound steps, whatever simulate's default.
 SOLVER = "per_phase"
 
 _DEG = 180.0 / math.pi
