@@ -419,9 +419,7 @@ def _window_integral(t_switch, t_from, t_final=OPTIONS.t_final, **terms):
     w.update(terms)
     weights = tn.LossWeights(**w, t_from=t_from)
     params = tn.TunableParams.paper(robot, "composite", t_switch, T_BOUNDS)
-    options = OPTIONS if t_final == OPTIONS.t_final else \
-        tn.SimOptions(t_final=t_final, n_save=OPTIONS.n_save, rtol=OPTIONS.rtol,
-                      atol=OPTIONS.atol)
+    options = dataclasses.replace(OPTIONS, t_final=t_final)
     loss, _ = tn.closed_loop_loss(params, robot, maneuver, weights, "composite", options)
     return float(loss)
 
