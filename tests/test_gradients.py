@@ -58,8 +58,9 @@ def tiny_problem():
     )
     # The smooth (softplus) limit penalty: the default squared hinge is only C¹, and a
     # central difference across its kink errs by O(h) (~1e-3 relative here).
+    # The tip term's weight makes it of the size of the elastic term here.
     weights = tn.LossWeights(u_limit=np.array([12.0, 18.0, 7.0, 3.0, 0.04, 0.04]),
-                             limit_softness=0.05)
+                             limit_softness=0.05, tip=100.0)
     return robot, maneuver, weights
 
 
@@ -166,24 +167,53 @@ def closed_loop():
     return get
 
 
+def _directional_derivatives(params, group, grad, loss):
+    """``(analytic, central difference)`` of ``loss`` along a fixed unit direction of
+    ``group``, the analytic one from ``grad``."""
+    x = getattr(params, group)
+    d = np.asarray(_directions([x], seed=len(group))[0])
+    d = d / np.linalg.norm(d) if d.ndim else np.asarray(1.0)
+    analytic = float(np.sum(np.asarray(getattr(grad, group)) * d))
+    h = H_LOSS[group]
+
+    def at(s):
+        return loss(eqx.tree_at(lambda p: getattr(p, group), params, jnp.asarray(x + s * d)))
+
+    return analytic, (at(h) - at(-h)) / (2 * h)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("stabilizer, group", CHECKS)
 def test_loss_gradient_matches_finite_differences(closed_loop, stabilizer, group):
     params, value_and_grad, loss0, g = closed_loop(stabilizer)
-    x = getattr(params, group)
-    d = np.asarray(_directions([x], seed=len(group))[0])
-    d = d / np.linalg.norm(d) if d.ndim else np.asarray(1.0)
-    analytic = float(np.sum(np.asarray(getattr(g, group)) * d))
-    h = H_LOSS[group]
-
-    def at(s):
-        p = eqx.tree_at(lambda p: getattr(p, group), params, jnp.asarray(x + s * d))
-        return float(value_and_grad(p)[0])
-
-    fd = (at(h) - at(-h)) / (2 * h)
+    analytic, fd = _directional_derivatives(params, group, g,
+                                            lambda p: float(value_and_grad(p)[0]))
     assert np.isfinite(loss0) and loss0 > 0
     assert abs(analytic) > 1e-8 * loss0, "the loss must depend on this group"
     assert abs(analytic - fd) <= RTOL_LOSS_FD * abs(fd), (stabilizer, group, analytic, fd)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("group", ["log_q", "switch_logit"])
+def test_tip_term_gradient_matches_finite_differences(closed_loop, group):
+    """The time-weighted tip deflection alone (every other weight 0; the same weights'
+    structure, so the compiled gradient of the composite checks is reused): its
+    gradient against central differences, in the gains and in the switching time."""
+    robot, maneuver, weights = tiny_problem()
+    weights = weights.replace(tracking=0.0, elastic=0.0, effort=0.0, limit=0.0,
+                              terminal=0.0, tip=1.0)
+    params = closed_loop("composite")[0]
+    batch = make_batch(robot, maneuver, BATCH_COMPOSITE)
+
+    def value_and_grad(p):
+        (loss, _), (g, _) = tn.batch_value_and_grad((p, weights), batch, OPTIONS)
+        return float(loss), g
+
+    loss0, g = value_and_grad(params)
+    analytic, fd = _directional_derivatives(params, group, g,
+                                            lambda p: value_and_grad(p)[0])
+    assert loss0 > 0 and abs(analytic) > 1e-6 * loss0, "the term must depend on this group"
+    assert abs(analytic - fd) <= RTOL_LOSS_FD * abs(fd), (group, analytic, fd)
 
 
 @pytest.mark.slow

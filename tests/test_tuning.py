@@ -231,6 +231,7 @@ def test_backtracking_under_a_soft_penalty_is_refused():
     (dict(learning_rate=-1.0), "learning_rate"),
     (dict(checkpoint_every=0), "checkpoint_every"),
     (dict(switch_lr_scale=-0.1), "switch_lr_scale = -0.1; expected >= 0"),
+    (dict(hold_lambda_e=1), "hold_lambda_e = 1; expected True or False"),
 ])
 def test_bad_config_is_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -385,6 +386,13 @@ def test_default_objective_scores_the_untuned_design_as_its_term_count():
     assert backed_off["limit_excess"] == out["limit_excess"]
     for name in ("tracking", "elastic", "effort", "terminal"):
         assert backed_off[name] == out[name]
+    # With the tip term asked for, it is normalized like the others: one more term.
+    tipped = tn.Tuner(robot, maneuver, config(), tip=True)
+    assert set(tn.active_terms(tipped.weights)) == set(scored) | {"tip"}
+    tipped_out = tipped.evaluate(tipped.init_params)
+    np.testing.assert_allclose(tipped_out["tip"], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(tipped_out["loss"], len(scored), rtol=1e-12)
+    assert tipped.untuned["terms"]["tip"] == tuner.untuned["terms"]["tip"] > 0
 
 
 def test_limit_margin_backs_off_the_penalty_in_the_scored_window_only():
@@ -415,7 +423,7 @@ def _window_integral(t_switch, t_from, t_final=OPTIONS.t_final, **terms):
     """The forward loss of the paper design on the tiny problem with only ``terms``
     weighted (the rest 0), scored from ``t_from``, run to ``t_final``."""
     robot, maneuver, _ = tiny_problem()
-    w = dict(tracking=0.0, elastic=0.0, effort=0.0, terminal=0.0, limit=0.0)
+    w = dict(tracking=0.0, elastic=0.0, effort=0.0, terminal=0.0, limit=0.0, tip=0.0)
     w.update(terms)
     weights = tn.LossWeights(**w, t_from=t_from)
     params = tn.TunableParams.paper(robot, "composite", t_switch, T_BOUNDS)
@@ -451,11 +459,42 @@ def test_a_window_inside_a_phase_matches_the_difference_of_two_runs():
     np.testing.assert_array_equal(np.asarray(cost.breakpoints), [t_from, T_SWITCH])
 
 
+def test_the_tip_term_is_the_time_weighted_tip_deflection_of_the_trajectory():
+    """The tip term integrated inside the ODE (from mode shapes at the tips) equals the
+    trapezoid rule of ``(t - t_from) sum_i w_i(l_i)^2`` on a dense save grid of the
+    same run, whose tips jaxflex.simulate computes by its own route."""
+    t_from = 1.3  # inside the inverse phase: the window spans the switch
+    value = _window_integral(T_SWITCH, t_from, tip=1.0)
+    robot, maneuver, _ = tiny_problem()
+    controller = tn.TunableParams.paper(robot, "composite", T_SWITCH, T_BOUNDS).to_controller(
+        robot)
+    ts = np.linspace(t_from, OPTIONS.t_final, 40001)
+    traj = jf.simulate(robot, maneuver, controller, OPTIONS.t_final, ts=ts,
+                       solver=diffrax.Tsit5(), rtol=OPTIONS.rtol, atol=OPTIONS.atol)
+    w = np.asarray(traj.tip_deflection)
+    integrand = (ts - t_from) * np.sum(w**2, axis=1)
+    reference = float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(ts)))
+    assert value > 0
+    np.testing.assert_allclose(value, reference, rtol=1e-6)
+    # Scored from the switch, the term is its part of the same integral (the weight
+    # moves with t_from: (t - t_s) instead of (t - t_from)).
+    late = _window_integral(T_SWITCH, T_SWITCH, tip=1.0)
+    mask = ts >= T_SWITCH
+    tail = (ts[mask] - T_SWITCH) * np.sum(w[mask] ** 2, axis=1)
+    np.testing.assert_allclose(
+        late, float(np.sum(0.5 * (tail[1:] + tail[:-1]) * np.diff(ts[mask]))), rtol=1e-5)
+
+
 def test_normalized_weights_leave_out_exact_terms():
     w = tn.normalized_weights({"tracking": 1e-28, "elastic": 2.0, "effort": 4.0,
                                "terminal": 0.5}, u_limit=1.0, t_from=5.0)
     assert float(w.tracking) == 0.0 and float(w.elastic) == 0.5 and float(w.terminal) == 2.0
     assert tn.active_terms(w) == ("elastic", "effort", "limit", "terminal")
+    assert float(w.tip) == 0.0  # scored only when asked for
+    tipped = tn.normalized_weights({"tracking": 1.0, "elastic": 2.0, "effort": 4.0,
+                                    "terminal": 0.5, "tip": 0.25}, u_limit=1.0, t_from=5.0,
+                                   tip=True)
+    assert float(tipped.tip) == 4.0 and "tip" in tn.active_terms(tipped)
     with pytest.raises(ValueError, match="untuned elastic"):
         tn.normalized_weights({"tracking": 1.0, "elastic": np.nan, "effort": 1.0,
                                "terminal": 1.0}, u_limit=1.0, t_from=0.0)
@@ -483,6 +522,19 @@ def test_a_frozen_lambda_e_does_not_move(runs):
     would scale up (same shapes as the runs: no new compile)."""
     tuner = make_tuner()
     tuner.frozen = ("lambda_e",)
+    start = tuner.params
+    tuner.step()
+    assert float(tuner.params.log_lambda_e) == float(start.log_lambda_e)
+    assert not np.array_equal(np.asarray(tuner.params.log_q), np.asarray(start.log_q))
+
+
+@pytest.mark.slow
+def test_a_held_lambda_e_does_not_move_with_initial_errors(runs):
+    """``hold_lambda_e`` freezes ``lambda_e`` on a batch that starts off its reference
+    (where it is otherwise tuned)."""
+    assert make_tuner().frozen == ()
+    tuner = make_tuner(hold_lambda_e=True)
+    assert tuner.frozen == ("lambda_e",)
     start = tuner.params
     tuner.step()
     assert float(tuner.params.log_lambda_e) == float(start.log_lambda_e)

@@ -36,7 +36,8 @@ _OBJECTIVE_HELP = (
     "energy of the links, control effort, final state error) is divided by the untuned "
     "design's own value, so the untuned design scores the number of its non-zero terms "
     "(4 for composite; 3 for decoupled and velocity feedback, whose tracking is exact) "
-    "and each term reads as a ratio to it. The actuator limits (--limits untuned) are "
+    "and each term reads as a ratio to it; --tip-term adds the time-weighted tip "
+    "deflection, normalized the same way. The actuator limits (--limits untuned) are "
     "the untuned design's own peak |u_k| over the whole maneuver, on each maneuver of "
     "the batch its own; their penalty covers the whole horizon, and the result is the "
     "best iterate that never exceeded them. "
@@ -106,6 +107,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--switch-lr-scale", type=finite_float(0), default=0.1, metavar="F",
                         help="factor on Adam's steps of the switching time (0.1: about 0.1 "
                         "of a gain's relative step; 0: t_s stays at --t-switch)")
+    parser.add_argument("--hold-lambda-e", action="store_true",
+                        help="keep lambda_e at the paper's value even when the batch has "
+                        "initial errors (with --switch-lr-scale 0 the inverse phase, and "
+                        "every input's peak in it, is then the untuned design's)")
     parser.add_argument("--checkpoint-every", type=int_in_range(1, _MAX_STEPS), default=10,
                         metavar="K", help="write a checkpoint every K steps (and at the end)")
     parser.add_argument("--n-save", type=int_in_range(2, _MAX_N_SAVE), default=101, metavar="N",
@@ -128,6 +133,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "(each halving costs one step), before the penalty's gradient takes "
                         "over; 0 (default): the penalty alone. Not with --resample or "
                         "--optimizer lbfgs")
+    parser.add_argument("--tip-term", action="store_true",
+                        help="also score the time-weighted tip deflection "
+                        "int (t - t_from) sum_i w_i(l_i)^2 dt over the scored window, "
+                        "normalized like the other terms: a smooth surrogate of the tip "
+                        "settling time, which the default objective does not score")
     parser.add_argument("--limit-weight", type=positive, default=1e6,
                         metavar="W", help="weight of the limit penalty, 1/s, on the squared "
                         "relative excess (the switch's input jump lasts a few ms)")
@@ -258,18 +268,21 @@ def run(args) -> int:
         stabilizer=args.stabilizer, options=options, t_switch=args.t_switch,
         batch_size=args.batch, resample=args.resample, seed=args.seed,
         learning_rate=args.lr, switch_lr_scale=args.switch_lr_scale,
-        checkpoint_every=args.checkpoint_every, backtrack=args.backtrack,
-        optimizer_name=args.optimizer,
+        hold_lambda_e=args.hold_lambda_e, checkpoint_every=args.checkpoint_every,
+        backtrack=args.backtrack, optimizer_name=args.optimizer,
     )
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
           f"the first batch: limits and normalization ...", flush=True)
     tuner = tuning.Tuner(robot, maneuver, config, t_from=t_from, limit_weight=args.limit_weight,
-                         limits=_LIMITS[args.limits], limit_margin=args.limit_margin)
+                         limits=_LIMITS[args.limits], limit_margin=args.limit_margin,
+                         tip=args.tip_term)
     untuned = tuner.untuned
     frozen_note = {
-        g: "not tuned: every maneuver of the batch starts on its reference, where the "
-        "inverse controller tracks exactly and the gradient of the loss with respect to "
-        "lambda_e is zero (use --batch > 1 for maneuvers with initial errors)"
+        g: ("not tuned: held at its initial value (--hold-lambda-e)" if args.hold_lambda_e
+            else "not tuned: every maneuver of the batch starts on its reference, where "
+            "the inverse controller tracks exactly and the gradient of the loss with "
+            "respect to lambda_e is zero (use --batch > 1 for maneuvers with initial "
+            "errors)")
         for g in tuner.frozen
     }
     for g, why in frozen_note.items():

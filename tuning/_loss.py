@@ -7,8 +7,9 @@ The loss of one maneuver is
       + w_effort ∫ |u|² dt                            (control effort; N², (N m)²)
       + w_limit ∫ Σ_k P(|u_k| / L_k - 1 - δ) dt       (soft actuator limits)
       + w_terminal |x(t_f) - x*|²                     (final state error, x = (z, zd))
+      + w_tip ∫ (t - t_from) Σ_i w_i(l_i)² dt          (time-weighted tip deflection; m² s²)
 
-The tracking, elastic and effort integrals run over the scored window
+The tracking, elastic, effort and tip integrals run over the scored window
 ``[t_from, t_final]``; the limit penalty runs over the whole horizon ``[0, t_final]``,
 because a peak anywhere in the maneuver breaks a limit. All integrals are computed
 inside the ODE (the running cost of :func:`jaxflex.simulate`), so ``L`` is a smooth
@@ -29,6 +30,13 @@ test is a check integral of the same hinge over the limits themselves (no margin
 jumps (the switch), while the solution itself stays inside. With a softness ``s > 0``
 it is the smooth ``P(x) = (s softplus(x / s))²``, which tends to the hinge as
 ``s -> 0`` but charges ``(0.69 s)²`` at the limit itself.
+
+The tip term is the ITSE criterion (integral of time-weighted squared error) of the
+tip deflections ``w_i(l_i)``: a smooth surrogate of the tip settling time, which is a
+last exit time from a band and has no useful gradient. Weighting by the time since
+``t_from`` charges the vibration that is left late in the window more than the first
+swing, so that the term falls with a faster decay and not only with a smaller
+amplitude. It is off (weight 0) unless asked for: the paper's design does not score it.
 
 The default objective (:func:`normalized_weights`, which :class:`tuning.Tuner` uses
 unless given weights) divides each term by the untuned design's own value, so that
@@ -54,7 +62,8 @@ from jaxtyping import Array, Float
 import jaxflex as jf
 
 #: Names of the loss terms, in the order of history.csv.
-TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
+#: ``tip`` is last, so that the columns of older history files keep their places.
+TERMS = ("tracking", "elastic", "effort", "limit", "terminal", "tip")
 #: The fields of :class:`LossWeights` besides the weights of :data:`TERMS`.
 _SETTINGS = ("u_limit", "limit_softness", "t_from", "limit_margin", "limit_probe")
 
@@ -90,6 +99,9 @@ class LossWeights(eqx.Module):
             peak to count: 1e6 charges a 1% excess held for 2 ms with 0.2.
         terminal: weight of ``|x(t_f) - x*|²`` (positions and velocities), 1/m².
             Default 1.
+        tip: weight of the time-weighted tip deflection
+            ``∫ (t - t_from) Σ_i w_i(l_i)² dt`` over the scored window, 1/(m² s²)
+            (module docstring). Default 0 (not scored).
         u_limit: actuator limits ``L_k`` on ``|u_k|``, N or N m, shape (m,) or scalar;
             ``inf`` (the default) switches the penalty off for that input.
         limit_softness: ``0`` (default) for the squared hinge, or the softness ``s`` in
@@ -127,6 +139,7 @@ class LossWeights(eqx.Module):
     effort: Float[Array, ""] = eqx.field(converter=_f64, default=1e-3)
     limit: Float[Array, ""] = eqx.field(converter=_f64, default=1e6)
     terminal: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
+    tip: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
     u_limit: Float[Array, "*m"] = eqx.field(converter=_f64, default=np.inf)
     limit_softness: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
     t_from: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
@@ -224,18 +237,20 @@ ACTIVE_FLOOR = 1e-16
 
 def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
                        limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                       limit_margin: float = 0.0) -> LossWeights:
+                       limit_margin: float = 0.0, tip: bool = False) -> LossWeights:
     """The default objective: each term divided by the untuned design's own value.
 
     Args:
         untuned_terms: the untuned design's UNWEIGHTED terms ``tracking``, ``elastic``,
-            ``effort`` and ``terminal`` (the breakdown of a loss with unit weights,
-            e.g. :func:`loss_terms`), in SI units.
+            ``effort`` and ``terminal`` (and ``tip`` with ``tip=True``; the breakdown
+            of a loss with unit weights, e.g. :func:`loss_terms`), in SI units.
         u_limit: actuator limits, N and N m (the untuned design's own peaks).
         t_from: start of the scored window, s.
         limit_weight: weight of the limit penalty, 1/s (not normalized: the untuned
             design, held to its own peaks, pays 0).
         limit_margin: the penalty's back-off from the limits (:class:`LossWeights`).
+        tip: also score the time-weighted tip deflection (:class:`LossWeights`
+            ``tip``), normalized like the others; default False (weight 0).
 
     Returns:
         :class:`LossWeights` with ``w_x = 1 / untuned_x`` for every term above
@@ -245,7 +260,7 @@ def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
     """
     weights = {}
     for name in TERMS:
-        if name == "limit":
+        if name == "limit" or (name == "tip" and not tip):
             continue
         value = float(untuned_terms[name])
         if not np.isfinite(value) or value < 0:
@@ -300,6 +315,8 @@ class RunningCost(eqx.Module):
     Attributes:
         weights: the :class:`LossWeights`.
         k1: the modal stiffnesses ``diag K1``, N/m, shape (nq,).
+        tip_map: the tip deflections' map ``w = tip_map q``, (N, nq) (block diagonal:
+            link ``i``'s mode shapes at its tip).
         margin_from: the time from which the penalty holds the backed-off limits
             (``LossWeights.limit_margin``), s.
         p: the number of outputs (static).
@@ -307,22 +324,26 @@ class RunningCost(eqx.Module):
 
     weights: LossWeights
     k1: Float[Array, " nq"]
+    tip_map: Float[Array, "N nq"]
     margin_from: Float[Array, ""]
     p: int = eqx.field(static=True)
 
-    def rates(self, t, z, zd, u, y_ref) -> Float[Array, " 5"]:
+    def rates(self, t, z, zd, u, y_ref) -> Float[Array, " 6"]:
         """The unweighted integrands at time ``t``: tracking, elastic, effort, limit
-        (with the margin from ``margin_from`` on) and the check (without it)."""
+        (with the margin from ``margin_from`` on), the check (without it) and the
+        time-weighted tip deflection."""
         q = z[self.p :]
         e = z[: self.p] - y_ref
         w = self.weights
         margin = jnp.where(t >= self.margin_from, w.limit_margin, 0.0)
+        tips = self.tip_map @ q
         return jnp.stack([
             jnp.sum(e**2),
             0.5 * jnp.sum(self.k1 * q**2),
             jnp.sum(u**2),
             _limit_penalty(u, w.u_limit * (1.0 - margin), w.limit_softness),
             _limit_penalty(u, w.u_limit, 0.0),
+            (t - w.t_from) * jnp.sum(tips**2),
         ])
 
     @property
@@ -335,7 +356,7 @@ class RunningCost(eqx.Module):
     def __call__(self, t, z, zd, u, y_ref):
         w = self.weights
         r = self.rates(t, z, zd, u, y_ref)
-        scored = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2]
+        scored = w.tracking * r[0] + w.elastic * r[1] + w.effort * r[2] + w.tip * r[5]
         return jnp.where(t >= w.t_from, scored, 0.0) + w.limit * r[3] + w.limit_probe * r[4]
 
 
@@ -349,7 +370,13 @@ def running_cost(weights: LossWeights, robot: jf.Robot, t_switch=None) -> Runnin
     """
     K = jf.stiffness_matrix(robot)
     start = weights.t_from if t_switch is None else jnp.minimum(weights.t_from, t_switch)
-    return RunningCost(weights=weights, k1=jnp.diagonal(K)[robot.p :],
+    # Link i's tip deflection is its mode shapes at x = l_i times its modal coordinates.
+    n, N = robot.n_modes, robot.n_links
+    tip_map = jnp.zeros((N, N * n))
+    for i in range(N):
+        length = robot.link_length[i]
+        tip_map = tip_map.at[i, i * n : (i + 1) * n].set(jf.mode_shape(length, length, n))
+    return RunningCost(weights=weights, k1=jnp.diagonal(K)[robot.p :], tip_map=tip_map,
                        margin_from=jnp.asarray(start, dtype=float), p=robot.p)
 
 

@@ -316,6 +316,9 @@ class TuneConfig:
         switch_lr_scale: factor on the steps of the switching time's logit in the
             default optimizer (:func:`default_optimizer`). Default 0.1; 0 keeps
             ``t_s`` at ``t_switch`` (the gains alone are tuned).
+        hold_lambda_e: keep ``lambda_e`` at its initial value even when the batch has
+            initial errors (default False). With ``t_s`` held too, the inverse phase,
+            and so every input's peak in it, is the untuned design's.
         checkpoint_every: write a checkpoint every this many steps (and at the end).
         backtrack: ``K >= 0``, the halvings toward the last feasible iterate that a step
             landing outside the limits gets before the penalty's gradient takes over
@@ -338,6 +341,7 @@ class TuneConfig:
     seed: int = 0
     learning_rate: float = 0.05
     switch_lr_scale: float = 0.1
+    hold_lambda_e: bool = False
     checkpoint_every: int = 10
     backtrack: int = 0
     optimizer_name: str = "adam"
@@ -356,6 +360,8 @@ class TuneConfig:
         if not (np.isfinite(self.switch_lr_scale) and self.switch_lr_scale >= 0):
             raise ValueError(f"switch_lr_scale = {self.switch_lr_scale!r}; expected >= 0 "
                              "(0 keeps t_s at t_switch)")
+        if not isinstance(self.hold_lambda_e, bool):
+            raise ValueError(f"hold_lambda_e = {self.hold_lambda_e!r}; expected True or False")
         if not isinstance(self.checkpoint_every, (int, np.integer)) or self.checkpoint_every < 1:
             raise ValueError(
                 f"checkpoint_every = {self.checkpoint_every!r}; expected an integer >= 1"
@@ -455,6 +461,9 @@ class Tuner:
             ``False`` (no limit). Only with ``weights=None``.
         limit_margin: the default objective's back-off from the limits
             (``LossWeights.limit_margin``; default 0). Only with ``weights=None``.
+        tip: also score the time-weighted tip deflection (``LossWeights.tip``, a
+            surrogate of the tip settling time), normalized like the other terms;
+            default False. Only with ``weights=None``.
         line_search: whether ``optimizer`` is a line-search method whose ``update``
             takes ``value``, ``grad`` and ``value_fn`` (``optax.lbfgs``); default: when
             ``config.optimizer_name == "lbfgs"``.
@@ -468,7 +477,7 @@ class Tuner:
                  *, weights: LossWeights | None = None,
                  optimizer: optax.GradientTransformation | None = None, init=None,
                  t_from: float | None = None, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                 limits: bool | str = True, limit_margin: float = 0.0,
+                 limits: bool | str = True, limit_margin: float = 0.0, tip: bool = False,
                  line_search: bool | None = None):
         if not isinstance(robot, jf.Robot):
             raise ValueError(f"robot = {robot!r}; expected a jaxflex.Robot")
@@ -530,12 +539,13 @@ class Tuner:
             )
         #: Parameter groups cut from the gradient: ``lambda_e`` when no sample starts
         #: off its reference (its gradient is then exactly zero).
-        self.frozen = () if has_initial_errors(robot, maneuver, config.scatter,
-                                               config.batch_size) else ("lambda_e",)
+        self.frozen = () if (has_initial_errors(robot, maneuver, config.scatter,
+                                                config.batch_size)
+                             and not config.hold_lambda_e) else ("lambda_e",)
         self.untuned = None  # the untuned design's peaks and terms (default objective)
         if weights is None:
             weights = self.default_weights(t_from=t_from, limit_weight=limit_weight,
-                                           limits=limits, limit_margin=limit_margin)
+                                           limits=limits, limit_margin=limit_margin, tip=tip)
         if config.backtrack and float(weights.limit_softness) > 0:
             raise ValueError(
                 f"config.backtrack = {config.backtrack} with weights.limit_softness = "
@@ -565,7 +575,8 @@ class Tuner:
                           first_index=step * (b - 1), scatter=self.config.scatter)
 
     def default_weights(self, *, t_from: float, limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                        limits: bool | str = True, limit_margin: float = 0.0) -> LossWeights:
+                        limits: bool | str = True, limit_margin: float = 0.0,
+                        tip: bool = False) -> LossWeights:
         """The default objective (:func:`tuning.normalized_weights`) of this problem.
 
         It simulates the untuned design (``init``) on every sample of
@@ -596,12 +607,13 @@ class Tuner:
             raise ValueError("the untuned design fails to simulate on the evaluation batch; "
                              "its peaks cannot set the limits")
         unit = LossWeights(u_limit=u_limit, t_from=t_from).replace(
-            tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0)
+            tracking=1.0, elastic=1.0, effort=1.0, limit=1.0, terminal=1.0, tip=1.0)
         # The cost does not choose the solver's steps (jaxflex.simulate), so the weights
         # do not move the steps: normalized, each untuned term is 1 to round-off.
         terms = self._terms(unit, batch)
         weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
-                                     limit_weight=limit_weight, limit_margin=limit_margin)
+                                     limit_weight=limit_weight, limit_margin=limit_margin,
+                                     tip=tip)
         self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
         return weights
 

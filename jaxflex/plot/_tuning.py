@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-_TERMS = ("tracking", "elastic", "effort", "limit", "terminal")
+_TERMS = ("tracking", "elastic", "effort", "limit", "terminal", "tip")
 
 
 def _figure(**kwargs):
@@ -24,7 +24,7 @@ def plot_loss_history(history: Sequence[Mapping], *, baseline: Sequence[float] |
 
     Args:
         history: rows with ``step``, ``loss``, the terms (``tracking``, ``elastic``,
-            ``effort``, ``limit``, ``terminal``) and ``grad_norm`` (history.csv's rows).
+            ``effort``, ``limit``, ``terminal``, ``tip``) and ``grad_norm`` (history.csv's rows).
         baseline: optional best-so-far loss of another tuner per evaluation (e.g. the
             random search), drawn against the same x axis.
         title: figure title.
