@@ -79,6 +79,11 @@ def main(argv=None) -> int:
     ap.add_argument("--hold-switch", action="store_true",
                     help="hold t_s at 5 s in every method (tune --switch-lr-scale 0): the "
                     "gains and lambda_e alone are searched")
+    ap.add_argument("--hold-lambda-e", action="store_true",
+                    help="hold lambda_e at the paper's value in every method "
+                    "(tune --hold-lambda-e)")
+    ap.add_argument("--tip-term", action="store_true",
+                    help="score the time-weighted tip deflection too (tune --tip-term)")
     ap.add_argument("--backtrack", type=int, default=0,
                     help="Adam's halvings toward its last feasible iterate "
                     "(tuning.TuneConfig.backtrack; 0: the penalty alone)")
@@ -99,11 +104,12 @@ def main(argv=None) -> int:
                              batch_size=batch, resample=False, seed=args.seed,
                              learning_rate=args.lr, optimizer_name=name,
                              switch_lr_scale=0.0 if args.hold_switch else 0.1,
+                             hold_lambda_e=args.hold_lambda_e,
                              backtrack=args.backtrack if name == "adam" else 0)
 
     c0, w0 = _clock()
     tuner = tn.Tuner(robot, maneuver, config(), limit_margin=args.limit_margin,
-                     limits=True if args.limits == "untuned" else "pooled")
+                     limits=True if args.limits == "untuned" else "pooled", tip=args.tip_term)
     c1, w1 = _clock()
     weights, eval_batch = tuner.weights, tuner.evaluation_batch()
     start = tuner.init_params
@@ -164,7 +170,8 @@ def main(argv=None) -> int:
     out = {"problem": args.problem, "batch": batch, "stabilizer": args.stabilizer,
            "steps": args.steps, "t_final": args.t_final, "cost_ratio": ratio,
            "limits": args.limits, "limit_margin": args.limit_margin,
-           "hold_switch": args.hold_switch, "backtrack": args.backtrack,
+           "hold_switch": args.hold_switch, "hold_lambda_e": args.hold_lambda_e,
+           "tip_term": args.tip_term, "backtrack": args.backtrack,
            "forward_cpu_s": t_fwd, "value_and_grad_cpu_s": t_vg,
            "value_and_grad_wall_s": float(np.median(vg_wall)),
            "budget_forward_equivalents": budget, "untuned_loss": untuned, "sigma": args.sigma,
@@ -266,13 +273,17 @@ def main(argv=None) -> int:
             a = _clock()
             # An infeasible improvement is a failed step of the (1+1)-ES.
             f = Feasible(budget, rejects=True)
-            if args.hold_switch:
-                import equinox as eqx
+            import equinox as eqx
 
-                def search_fn(p, f=f):
-                    return f(eqx.tree_at(lambda q: q.switch_logit, p, start.switch_logit))
-            else:
-                search_fn = f
+            held = [k for k, on in (("switch_logit", args.hold_switch),
+                                    ("log_lambda_e", bool(tuner.frozen))) if on]
+
+            def search_fn(p, f=f):
+                # The held parameters stay at the start, as in Adam and CMA-ES.
+                if not held:
+                    return f(p)
+                return f(eqx.tree_at(lambda q: [getattr(q, k) for k in held], p,
+                                     [getattr(start, k) for k in held]))
             rs = tn.random_search(search_fn, start, budget, sigma=args.sigma, seed=args.seed)
             b = _clock()
             out["methods"]["random"] = {"loss": f.best, "evaluations": f.n,
