@@ -317,6 +317,30 @@ def test_cli_refuses_bad_options_before_compiling(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
+def test_cli_passes_the_tip_term_and_the_held_lambda_e_to_the_tuner(tmp_path, monkeypatch):
+    """``--tip-term`` and ``--hold-lambda-e`` reach the Tuner (stopped there, before it
+    simulates anything)."""
+    from jaxflex.cli import main
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(robot, maneuver, config, **kwargs):
+        seen.update(kwargs, config=config)
+        raise Stop
+
+    monkeypatch.setattr(tn, "Tuner", capture)
+    with pytest.raises(Stop):
+        main(["tune", "--tip-term", "--hold-lambda-e", "--quiet", "--out", str(tmp_path)])
+    assert seen["tip"] is True and seen["config"].hold_lambda_e is True
+    seen.clear()
+    with pytest.raises(Stop):
+        main(["tune", "--quiet", "--out", str(tmp_path)])
+    assert seen["tip"] is False and seen["config"].hold_lambda_e is False
+
+
 def test_plots_return_figures():
     from matplotlib.figure import Figure
 
