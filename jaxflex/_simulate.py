@@ -362,12 +362,14 @@ def _prepare_inputs(robot, maneuver, controller, t_final, n_save, ts, rtol, atol
     if ts is None:
         ts = jnp.linspace(0.0, t_final, check_int("n_save", n_save, 2))
     else:
+        # Checked as NumPy values where they are concrete: save times given as a NumPy
+        # array inside a jit (a grid fixed at trace time) are checked too.
+        tn = np.asarray(ts, dtype=np.float64) if is_concrete(ts) else None
         ts = jnp.asarray(ts, dtype=jnp.float64)
-        check_finite("ts", ts)
+        check_finite("ts", ts if tn is None else tn)
         if ts.ndim != 1 or ts.size < 1:
             raise ValueError(f"ts has shape {ts.shape}; expected a 1-D array of save times")
-        tn = np.asarray(ts)
-        if tn.min() < 0 or tn.max() > t_final or np.any(np.diff(tn) < 0):
+        if tn is not None and (tn.min() < 0 or tn.max() > t_final or np.any(np.diff(tn) < 0)):
             raise ValueError(
                 f"ts must be non-decreasing within [0, t_final = {t_final}] s; "
                 f"got min {tn.min()}, max {tn.max()}"

@@ -509,6 +509,31 @@ def test_the_tip_term_is_the_time_weighted_tip_deflection_of_the_trajectory():
         late, float(np.sum(0.5 * (tail[1:] + tail[:-1]) * np.diff(ts[mask]))), rtol=1e-5)
 
 
+@pytest.mark.slow
+def test_held_out_peaks_read_the_kick_after_the_switch():
+    """The held-out comparison's peak inputs match tuning.peak_inputs (a dense grid
+    refined around each peak) on the same samples, the link actuators' kick after the
+    switch included: the held-out grid is dense there (tuning._holdout.save_times)."""
+    from tuning._holdout import HOLDOUT_KICK_WINDOW, save_times
+
+    robot, maneuver, weights = tiny_problem()
+    params = tn.TunableParams.paper(robot, "composite", T_SWITCH, T_BOUNDS)
+    ts = save_times(OPTIONS.t_final, [T_SWITCH, T_SWITCH])
+    assert np.all(np.diff(ts) > 0) and ts[0] == 0.0 and ts[-1] == OPTIONS.t_final
+    assert np.sum((ts > T_SWITCH) & (ts < T_SWITCH + HOLDOUT_KICK_WINDOW)) > 1000
+    result = tn.holdout(robot, maneuver, {"paper": params}, weights, OPTIONS, n=2, seed=0,
+                        scatter=SCATTER, progress=False)
+    samples = tn.draw_samples(robot, maneuver, [0, 1], seed=0, scatter=SCATTER)
+    for i in range(2):
+        sample = jax.tree.map(lambda x, i=i: x[i], samples)
+        peaks, traj = tn.peak_inputs(sample.robot, sample.maneuver,
+                                     params.to_controller(sample.robot), OPTIONS.t_final,
+                                     rtol=OPTIONS.rtol, atol=OPTIONS.atol)
+        kick = np.abs(np.asarray(traj.u))[:, -1].argmax()
+        assert float(traj.ts[kick]) > T_SWITCH  # the link actuators peak after the switch
+        np.testing.assert_allclose(result.per_sample["paper"]["peak_u"][i], peaks, rtol=1e-3)
+
+
 def test_normalized_weights_leave_out_exact_terms():
     w = tn.normalized_weights({"tracking": 1e-28, "elastic": 2.0, "effort": 4.0,
                                "terminal": 0.5}, u_limit=1.0, t_from=5.0)

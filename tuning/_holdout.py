@@ -28,11 +28,18 @@ import jaxflex as jf
 from ._loss import LossWeights, SimOptions, simulate_with_loss
 from ._params import TunableParams
 
-#: Save points of the held-out simulations over the horizon: 5 ms apart over 20 s,
-#: for the settling time and the peak inputs (the stabilizer's kick peaks a few ms after
-#: the switch, so a peak on this grid can sit below the true one by a few percent; both
-#: designs are measured on the same grid).
+#: Equally spaced save points of the held-out simulations over the horizon: 5 ms apart
+#: over 20 s, for the settling times and the peaks away from the switch.
 HOLDOUT_N_SAVE = 4001
+#: The stabilizer's kick after the switch rings at the closed loop's fastest modes (near
+#: 190 Hz on the paper robot: a 5 ms period) and peaks within tens of ms of the switch.
+#: On the 5 ms grid alone its peak can read far below the true one (19.2 N m against
+#: 11.2 on one held-out maneuver), and a design that shifts the ringing by a ms reads
+#: as a higher or lower peak than it is. The held-out grid therefore adds
+#: ``HOLDOUT_KICK_POINTS`` points 0.05 ms apart after each design's switch
+#: (``HOLDOUT_KICK_WINDOW`` s), where a 190 Hz peak reads within 4e-4 of its value.
+HOLDOUT_KICK_WINDOW = 0.2
+HOLDOUT_KICK_POINTS = 4000
 
 #: Statistics reported per quantity.
 PERCENTILES = (50, 95)
@@ -60,16 +67,28 @@ def draw_samples(robot: jf.Robot, maneuver: jf.Maneuver, indices, *, seed: int,
     return jax.vmap(one)(jnp.asarray(indices))
 
 
+def save_times(t_final: float, switch_times) -> np.ndarray:
+    """The held-out save grid: :data:`HOLDOUT_N_SAVE` points over ``[0, t_final]`` and
+    :data:`HOLDOUT_KICK_POINTS` in the :data:`HOLDOUT_KICK_WINDOW` after each switch
+    time (s) of ``switch_times``, sorted."""
+    grids = [np.linspace(0.0, t_final, HOLDOUT_N_SAVE)]
+    h = HOLDOUT_KICK_WINDOW / HOLDOUT_KICK_POINTS
+    for t_s in sorted({float(t) for t in switch_times}):
+        # Half a spacing off the switch and off the 5 ms grid: no time is saved twice.
+        grids.append(np.clip(t_s + h * (np.arange(HOLDOUT_KICK_POINTS) + 0.5), 0.0, t_final))
+    return np.sort(np.concatenate(grids))
+
+
 @eqx.filter_jit
 def _chunk(params: TunableParams, weights: LossWeights, samples: jf.Sample,
-           options: SimOptions):
+           options: SimOptions, ts: tuple):
     def gains(sample):
         return params.to_controller(sample.robot).prepare(sample.robot, sample.maneuver)
 
     def one(sample, prepared):
         controller = jf.Prepared(params.to_controller(sample.robot), prepared)
         traj, loss, _ = simulate_with_loss(controller, sample.robot, sample.maneuver, weights,
-                                           options)
+                                           options, ts=np.asarray(ts))
         metrics = jf.trajectory_metrics(sample.robot, sample.maneuver, traj)
         return {"loss": loss, "status": traj.status,
                 "settling_time": metrics.settling_time,
@@ -119,8 +138,9 @@ def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: Loss
         robot, maneuver: the nominal problem.
         designs: ``{name: TunableParams}``, e.g. ``{"untuned": ..., "tuned": ...}``.
         weights: the objective the loss column reports (the tuner's).
-        options: how each simulation runs; its ``n_save`` is replaced by
-            :data:`HOLDOUT_N_SAVE` (a fine grid for the settling times and peaks).
+        options: how each simulation runs; its save grid is replaced by
+            :func:`save_times` of every design's switch (a fine grid for the settling
+            times and the peaks, the same for every design).
         n: number of held-out samples.
         seed: their Monte Carlo seed (use one the tuner did not draw from).
         scatter: the perturbation model (default ``jaxflex.Scatter()``).
@@ -156,7 +176,10 @@ def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: Loss
         max_steps = min(options.max_steps, max(2000, int(1000 * options.t_final)))
     if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps = {max_steps!r}; expected an integer >= 1")
-    options = dataclasses.replace(options, n_save=HOLDOUT_N_SAVE, max_steps=int(max_steps))
+    options = dataclasses.replace(options, max_steps=int(max_steps))
+    # One grid for every design (and one compiled program): static, as a tuple.
+    ts = tuple(save_times(options.t_final,
+                          [float(p.t_switch()) for p in designs.values()]).tolist())
     size = min(int(chunk), int(n))
     n_chunks = -(-int(n) // size)
     bar = None
@@ -174,7 +197,7 @@ def holdout(robot: jf.Robot, maneuver: jf.Maneuver, designs: dict, weights: Loss
                 # compiled shape); the repeats are dropped.
                 idx = np.minimum(np.arange(c * size, (c + 1) * size), n - 1)
                 samples = draw_samples(robot, maneuver, idx, seed=seed, scatter=scatter)
-                out = jax.tree.map(np.asarray, _chunk(params, weights, samples, options))
+                out = jax.tree.map(np.asarray, _chunk(params, weights, samples, options, ts))
                 keep = min(size, n - c * size)
                 parts.append(jax.tree.map(lambda x, k=keep: x[:k], out))
                 if bar is not None:

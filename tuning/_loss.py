@@ -451,14 +451,18 @@ _LOSS_SOLVERS = {"tsit5": _SOLVER, "per_phase": "per_phase"}
 LOSS_SOLVERS = tuple(_LOSS_SOLVERS)
 
 
-def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions):
-    """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad)."""
+def simulate_with_loss(controller, robot, maneuver, weights, options: SimOptions, ts=None):
+    """``(trajectory, loss, terminal_term)`` of one closed-loop run (pure; jit/vmap/grad).
+
+    ``ts``: save times (a concrete array ending at ``options.t_final``) instead of
+    ``options.n_save`` equally spaced ones."""
     cost = running_cost(weights, robot, controller.switch_time())
     # Tsit5 in both phases by default: a reverse pass through jaxflex.StiffSwitch's
     # implicit stages compiles for far longer than the explicit solve's, and the
     # tuner's figures and gradient checks are those of the explicit solve.
     traj = jf.simulate(
-        robot, maneuver, controller, options.t_final, n_save=options.n_save,
+        robot, maneuver, controller, options.t_final,
+        n_save=options.n_save, ts=ts,
         solver=_LOSS_SOLVERS[options.solver],
         rtol=options.rtol, atol=options.atol, max_steps=options.max_steps,
         adjoint=make_adjoint(options.adjoint, options.checkpoints), running_cost=cost,
