@@ -33,11 +33,12 @@ from ._params import TunableParams
 HOLDOUT_N_SAVE = 4001
 #: The stabilizer's kick after the switch rings at the closed loop's fastest modes (near
 #: 190 Hz on the paper robot: a 5 ms period) and peaks within tens of ms of the switch.
-#: On the 5 ms grid alone its peak can read far below the true one (19.2 N m against
-#: 11.2 on one held-out maneuver), and a design that shifts the ringing by a ms reads
-#: as a higher or lower peak than it is. The held-out grid therefore adds
-#: ``HOLDOUT_KICK_POINTS`` points 0.05 ms apart after each design's switch
-#: (``HOLDOUT_KICK_WINDOW`` s), where a 190 Hz peak reads within 4e-4 of its value.
+#: On the 5 ms grid alone its peak reads far below the true one (the 95th percentile of
+#: the paper design's input 6 over 256 maneuvers: 14.5 N m against 23.0), and a design
+#: that shifts the ringing by a ms reads as a higher or lower peak than it is. The
+#: held-out grid therefore adds ``HOLDOUT_KICK_POINTS`` points 0.05 ms apart after each
+#: design's switch (``HOLDOUT_KICK_WINDOW`` s), where a 190 Hz peak reads within 4e-4
+#: of its value.
 HOLDOUT_KICK_WINDOW = 0.2
 HOLDOUT_KICK_POINTS = 4000
 
