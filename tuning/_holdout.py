@@ -75,7 +75,8 @@ def save_times(t_final: float, switch_times) -> np.ndarray:
     grids = [np.linspace(0.0, t_final, HOLDOUT_N_SAVE)]
     h = HOLDOUT_KICK_WINDOW / HOLDOUT_KICK_POINTS
     for t_s in sorted({float(t) for t in switch_times}):
-        # Half a spacing off the switch and off the 5 ms grid: no time is saved twice.
+        # Half a spacing off the switch and off the 5 ms grid; a window that runs past
+        # t_final repeats t_final (save times need only be non-decreasing).
         grids.append(np.clip(t_s + h * (np.arange(HOLDOUT_KICK_POINTS) + 0.5), 0.0, t_final))
     return np.sort(np.concatenate(grids))
 
