@@ -341,6 +341,20 @@ def test_cli_passes_the_tip_term_and_the_held_lambda_e_to_the_tuner(tmp_path, mo
     assert seen["tip"] is False and seen["config"].hold_lambda_e is False
 
 
+def test_the_cli_says_why_each_held_parameter_is_not_tuned():
+    from types import SimpleNamespace
+
+    from tuning._cli import not_tuned_notes
+
+    args = SimpleNamespace(hold_lambda_e=True, switch_lr_scale=0.0, t_switch=5.0)
+    notes = not_tuned_notes(args, ("lambda_e",))
+    assert "--hold-lambda-e" in notes["lambda_e"] and "5.0 s" in notes["t_s"]
+    args = SimpleNamespace(hold_lambda_e=False, switch_lr_scale=0.1, t_switch=5.0)
+    assert set(not_tuned_notes(args, ("lambda_e",))) == {"lambda_e"}
+    assert "zero" in not_tuned_notes(args, ("lambda_e",))["lambda_e"]
+    assert not_tuned_notes(args, ()) == {}
+
+
 def test_plots_return_figures():
     from matplotlib.figure import Figure
 

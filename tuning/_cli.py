@@ -223,6 +223,23 @@ def write_holdout_csv(path, per_sample, input_names) -> None:
                                  *[float(x) for x in rows["peak_u"][i]]])
 
 
+def not_tuned_notes(args, frozen) -> dict:
+    """Why each parameter that the run holds is not tuned (``tuned.json``'s
+    ``not_tuned``): the Tuner's ``frozen`` groups, and ``t_s`` under
+    ``--switch-lr-scale 0``."""
+    notes = {
+        g: ("not tuned: held at its initial value (--hold-lambda-e)" if args.hold_lambda_e
+            else "not tuned: every maneuver of the batch starts on its reference, where "
+            "the inverse controller tracks exactly and the gradient of the loss with "
+            "respect to lambda_e is zero (use --batch > 1 for maneuvers with initial "
+            "errors)")
+        for g in frozen
+    }
+    if args.switch_lr_scale == 0:
+        notes["t_s"] = f"not tuned: held at --t-switch {args.t_switch} s (--switch-lr-scale 0)"
+    return notes
+
+
 def _holdout_verdict(summary: dict) -> dict:
     """Whether the tuned design beats the untuned one on the held-out set (issue targets:
     lower median and 95th percentile of the loss and of the tip settling time, no higher
@@ -277,14 +294,7 @@ def run(args) -> int:
                          limits=_LIMITS[args.limits], limit_margin=args.limit_margin,
                          tip=args.tip_term)
     untuned = tuner.untuned
-    frozen_note = {
-        g: ("not tuned: held at its initial value (--hold-lambda-e)" if args.hold_lambda_e
-            else "not tuned: every maneuver of the batch starts on its reference, where "
-            "the inverse controller tracks exactly and the gradient of the loss with "
-            "respect to lambda_e is zero (use --batch > 1 for maneuvers with initial "
-            "errors)")
-        for g in tuner.frozen
-    }
+    frozen_note = not_tuned_notes(args, tuner.frozen)
     for g, why in frozen_note.items():
         print(f"{g}: {why}", flush=True)
     result = tuner.run(args.steps, checkpoint_dir=out / "checkpoint", resume=args.resume,
