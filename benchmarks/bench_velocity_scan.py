@@ -70,12 +70,12 @@ def main(argv=None) -> int:
     # The CLI's defaults: 20 s, rtol 1e-7, atol rtol/100, the untuned peaks as limits.
     options = tn.SimOptions(t_final=args.t_final, n_save=101, rtol=1e-7, atol=1e-9)
     config = tn.TuneConfig(stabilizer="velocity", options=options, t_switch=5.0)
-    tuner = tn.Tuner(robot, maneuver, config)
-    batch, start = tuner.evaluation_batch(), tuner.init_params
-    lo, hi = start.t_bounds
+    lo, hi = config.bounds
     for t in tss:
         if not lo < t < hi:
             ap.error(f"--t-switch {t}; expected inside the tuner's bounds ({lo}, {hi})")
+    tuner = tn.Tuner(robot, maneuver, config)
+    batch, start = tuner.evaluation_batch(), tuner.init_params
 
     def at(lam: float, t_s: float):
         s = float(np.log((t_s - lo) / (hi - t_s)))
