@@ -7,10 +7,8 @@ at, so whether the tuner's default objective can be halved is a question of a gr
 not of the optimizer. This script evaluates the tuner's own loss (the same
 ``tuning.Tuner``, weights and limits as the CLI's defaults) at every point of
 ``--lambda`` x ``--t-switch`` with the tuner's own compiled value-and-gradient, which
-gives the loss's terms and the check integral over the limits exactly as the tuner
-reads them (``tuning.limit_excess``: off the gradient in the weights; a second forward
-run under ``limit_probe = 1`` takes other adaptive steps, and the difference of the two
-carries their round-off, about 1e-11 s here, ten times the tolerance). A point is
+gives the loss's weighted terms and the check integral over the limits as the tuner
+reads them (``tuning.limit_excess``, off the gradient in the weights). A point is
 feasible when the check is at most ``tuning.FEASIBILITY_TOLERANCE``, the rule the
 tuner selects by.
 
