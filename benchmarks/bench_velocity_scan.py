@@ -59,7 +59,6 @@ def main(argv=None) -> int:
             ap.error(f"{name} = {vals!r}; expected positive numbers")
 
     import equinox as eqx
-    import jax.numpy as jnp
 
     import jaxflex as jf
     import tuning as tn
@@ -76,10 +75,10 @@ def main(argv=None) -> int:
     batch, start = tuner.evaluation_batch(), tuner.init_params
 
     def at(lam: float, t_s: float):
-        s = float(np.log((t_s - lo) / (hi - t_s)))
-        return eqx.tree_at(lambda p: (p.log_velocity_gain, p.switch_logit), start,
-                           (start.log_velocity_gain + np.log(lam),
-                            jnp.asarray(s, dtype=jnp.float64)))
+        # The paper design switched at t_s (the library's own map onto the switching
+        # logit), with its velocity gain scaled by lam.
+        p = tn.TunableParams.paper(robot, "velocity", t_s, (lo, hi))
+        return eqx.tree_at(lambda q: q.log_velocity_gain, p, p.log_velocity_gain + np.log(lam))
 
     rows, t0 = [], time.perf_counter()
     for lam in lams:
