@@ -174,6 +174,58 @@ DEFAULT_ATOL = 1e-9
 _DT0_ADAPTIVE = 1e-4
 
 
+class _DetachedStepSizes(diffrax.AbstractAdaptiveStepSizeController):
+    """A step-size controller whose step SIZES carry no derivative.
+
+    diffrax stops the gradient of the PID controller's factor but not of the previous
+    step, ``dt_next = (t1 - t0) * factor``. A step clipped to land on a jump time (the
+    end of the reference at ``tau``, a term of the running cost switching on) has a size
+    ``tau - t_k`` that moves with anything the earlier steps move with, the switching
+    time ``t_s`` above all: from there ``d dt_j / d t_s = -dt_j / (tau - t_k)`` for
+    every later step, a chain that grows as ``1 / (tau - t_k)`` when a step happens to
+    end just before ``tau``. Each step's value then carries the vector field times that
+    derivative, cancelled only up to the local truncation error, and the derivative of
+    a loss with respect to ``t_s`` read through the solve is the derivative of the
+    solver's error (measured: 22464 against a central difference of 1.4 on the tuned
+    decoupled design, `tests/test_gradients.py`).
+
+    Here the grid is a function of ``t_s`` only where it must be: every step starts
+    where the last one ended (so a phase that starts at ``t_s`` is shifted with it, and
+    the step that ends on a phase's ``t1`` or on a jump time takes the derivative of
+    that end), and its size is a constant of the differentiation. That is the
+    derivative of a solve on a grid that translates with its start, which is what the
+    tolerance makes of the solution anyway.
+    """
+
+    inner: diffrax.PIDController
+
+    @property
+    def rtol(self):
+        return self.inner.rtol
+
+    @property
+    def atol(self):
+        return self.inner.atol
+
+    @property
+    def norm(self):
+        return self.inner.norm
+
+    def wrap(self, direction):
+        return _DetachedStepSizes(self.inner.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        t_next, state = self.inner.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return t0 + jax.lax.stop_gradient(t_next - t0), state
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
+                        controller_state):
+        keep, next_t0, next_t1, made_jump, state, result = self.inner.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state)
+        next_t1 = next_t0 + jax.lax.stop_gradient(next_t1 - next_t0)
+        return keep, next_t0, next_t1, made_jump, state, result
+
+
 def _state_norm(error) -> Array:
     """The step controller's error norm: RMS over the state (z, zd, the integral of the
     tracking error) with the running cost's error counted as 0.
@@ -241,8 +293,9 @@ def _simulate(
         if breaks is not None:
             breaks = jax.lax.stop_gradient(jnp.asarray(breaks, dtype=jnp.float64))
             jumps = jnp.concatenate([jumps, jnp.atleast_1d(breaks)])
-        step_control = diffrax.PIDController(
-            rtol=rtol, atol=atol, jump_ts=jumps, norm=_state_norm
+        step_control = diffrax.ClipStepSizeController(
+            _DetachedStepSizes(diffrax.PIDController(rtol=rtol, atol=atol, norm=_state_norm)),
+            jump_ts=jumps,
         )
         dt0 = _DT0_ADAPTIVE
     else:

@@ -246,3 +246,35 @@ def test_batch_loss_is_the_mean_of_self_contained_single_losses(closed_loop):
               for i in range(BATCH_COMPOSITE)]
     assert losses[0] != losses[1]  # the perturbed sample is a different problem
     np.testing.assert_allclose(np.mean(losses), loss0, rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_switching_time_gradient_before_the_end_of_the_reference(closed_loop):
+    """A switch before the reference ends (``t_s < tau``, where the tuner takes the
+    paper design): the stabilizer's phase starts at ``t_s`` and its adaptive steps are
+    clipped to land on ``tau``. The gradient in ``t_s`` of decoupled feedback's loss at
+    the tuner's tolerance (rtol 1e-7) against central differences at rtol 1e-10.
+
+    It fails if the step sizes carry a derivative (diffrax's own controller): the step
+    clipped onto ``tau`` then hands ``-1 / (tau - t_k)`` times every later step's size
+    to the gradient, which multiplies the solver's local error. Measured here: 4.7e-3
+    and 1.2e-2 relative at t_s = 1.8 and 1.9 s with the sizes differentiated, 4.5e-6
+    and 3.0e-5 with them detached (on the paper robot, 22464 against a central
+    difference of 1.4)."""
+    robot, maneuver, weights = tiny_problem()
+    _, value_and_grad, _, _ = closed_loop("decoupled")
+    batch = make_batch(robot, maneuver, 1)
+    loose = tn.SimOptions(t_final=T_FINAL, n_save=6, rtol=1e-7, atol=1e-9)
+    h = H_LOSS["switch_logit"]
+    for t_s in (1.8, 1.9):
+        params = tn.TunableParams.paper(robot, "decoupled", t_s, T_BOUNDS)
+        (_, aux), (g, _) = tn.batch_value_and_grad((params, weights), batch, loose)
+        assert np.all(np.asarray(aux["status"]) == 0)
+
+        def at(s, params=params):
+            p = eqx.tree_at(lambda p: p.switch_logit, params, params.switch_logit + s)
+            return float(value_and_grad(p)[0])
+
+        fd = (at(h) - at(-h)) / (2 * h)
+        analytic = float(g.switch_logit)
+        assert abs(analytic - fd) <= 1e-3 * abs(fd), (t_s, analytic, fd)
