@@ -185,16 +185,16 @@ class _DetachedStepSizes(diffrax.AbstractAdaptiveStepSizeController):
     every later step, a chain that grows as ``1 / (tau - t_k)`` when a step happens to
     end just before ``tau``. Each step's value then carries the vector field times that
     derivative, cancelled only up to the local truncation error, and the derivative of
-    a loss with respect to ``t_s`` read through the solve is the derivative of the
-    solver's error (measured: 22464 against a central difference of 1.4 on the tuned
-    decoupled design, `tests/test_gradients.py`).
+    a loss with respect to ``t_s`` read through the solve is dominated by the
+    derivative of the solver's error (``tests/test_gradients.py``,
+    ``test_switching_time_gradient_before_the_end_of_the_reference``).
 
     Here the grid is a function of ``t_s`` only where it must be: every step starts
     where the last one ended (so a phase that starts at ``t_s`` is shifted with it, and
     the step that ends on a phase's ``t1`` or on a jump time takes the derivative of
-    that end), and its size is a constant of the differentiation. That is the
-    derivative of a solve on a grid that translates with its start, which is what the
-    tolerance makes of the solution anyway.
+    that end), and its size is a constant of the differentiation. The derivative is
+    then that of a solve on fixed step sizes, which tends to the exact sensitivity as
+    the tolerance shrinks.
     """
 
     inner: diffrax.PIDController
