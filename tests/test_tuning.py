@@ -341,6 +341,78 @@ def test_cli_passes_the_tip_term_and_the_held_lambda_e_to_the_tuner(tmp_path, mo
     assert seen["tip"] is False and seen["config"].hold_lambda_e is False
 
 
+def test_the_cli_passes_its_switching_starts_to_the_tuner(tmp_path, monkeypatch, capsys):
+    """``--switch-starts``: 'auto' is every 0.1 s from 1 s before --t-switch to 0.5 s
+    after it, none when t_s is held; a list passes as given; a time outside the bounds
+    is refused with one line, before anything is simulated."""
+    from jaxflex.cli import main
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(robot, maneuver, config, **kwargs):
+        seen["config"] = config
+        raise Stop
+
+    monkeypatch.setattr(tn, "Tuner", capture)
+    for extra, want in (([], tuple(np.round(np.r_[np.arange(4.0, 4.95, 0.1),
+                                                  np.arange(5.1, 5.55, 0.1)], 10))),
+                        (["--switch-lr-scale", "0"], ()),
+                        (["--switch-starts", "none"], ()),
+                        (["--switch-starts", "4.4,4.6"], (4.4, 4.6))):
+        with pytest.raises(Stop):
+            main(["tune", "--quiet", "--out", str(tmp_path), *extra])
+        np.testing.assert_allclose(seen["config"].switch_starts, want, rtol=0, atol=1e-12)
+        assert len(seen["config"].switch_starts) == len(want)
+    for spec in ("50", "4.4,x"):
+        assert main(["tune", "--switch-starts", spec, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--switch-starts" in err[0] and spec in err[0], err
+
+
+@pytest.mark.parametrize("starts, match", [
+    ((0.1,), "switch_starts contains 0.1"),
+    ((np.nan,), "switch_starts contains nan"),
+    ([2.0], "expected a tuple"),
+])
+def test_bad_switching_starts_are_refused(starts, match):
+    with pytest.raises(ValueError, match=match):
+        config(switch_starts=starts)
+
+
+def test_with_t_switch_is_the_paper_parametrization_and_checks_its_bounds():
+    robot, _, _ = tiny_problem()
+    moved = tn.TunableParams.paper(robot, "velocity", T_SWITCH, T_BOUNDS).with_t_switch(2.0)
+    direct = tn.TunableParams.paper(robot, "velocity", 2.0, T_BOUNDS)
+    assert float(moved.switch_logit) == float(direct.switch_logit)
+    assert float(moved.log_velocity_gain) == float(direct.log_velocity_gain)
+    with pytest.raises(ValueError, match="t_switch = 4.5 s; expected strictly inside"):
+        moved.with_t_switch(4.5)
+
+
+@pytest.mark.slow
+def test_the_run_starts_from_the_lowest_switching_start():
+    """With ``switch_starts`` the run starts from the initial gains at the scored
+    switching time of lowest loss (every one feasible under the tests' soft penalty),
+    on the objective of the untuned design; the first step's row scores that start."""
+    robot, maneuver, weights = tiny_problem()
+    tuner = tn.Tuner(robot, maneuver, config(switch_starts=(2.0, 3.0)), weights=weights)
+    scan = tuner.start_scan
+    np.testing.assert_allclose([r["t_s"] for r in scan], [T_SWITCH, 2.0, 3.0], rtol=1e-12)
+    assert all(r["feasible"] for r in scan)
+    best = min(scan, key=lambda r: r["loss"])
+    assert len({r["loss"] for r in scan}) == 3  # the switching time matters here
+    np.testing.assert_allclose(float(tuner.start_params.t_switch()), best["t_s"], rtol=1e-12)
+    assert tuner.weights is weights and tuner.params is tuner.start_params
+    for group in ("log_q", "log_r", "log_lambda_e"):
+        np.testing.assert_array_equal(getattr(tuner.start_params, group),
+                                      getattr(tuner.init_params, group))
+    row = tuner.step()
+    np.testing.assert_allclose(row["loss"], best["loss"], rtol=1e-12)
+
+
 def test_the_cli_says_why_each_held_parameter_is_not_tuned():
     from types import SimpleNamespace
 

@@ -107,6 +107,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--switch-lr-scale", type=finite_float(0), default=0.1, metavar="F",
                         help="factor on Adam's steps of the switching time (0.1: about 0.1 "
                         "of a gain's relative step; 0: t_s stays at --t-switch)")
+    parser.add_argument("--switch-starts", default="auto", metavar="SPEC",
+                        help="switching times to start from: before the first step the "
+                        "paper's gains are scored switched at --t-switch and at each of "
+                        "these, and the run starts from the lowest feasible one (the "
+                        "objective stays the untuned design's at --t-switch). 'auto': every "
+                        "0.1 s from 1 s before --t-switch to 0.5 s after it (none under "
+                        "--switch-lr-scale 0, which holds t_s); 'none'; or comma-separated "
+                        "times in s")
     parser.add_argument("--hold-lambda-e", action="store_true",
                         help="keep lambda_e at the paper's value even when the batch has "
                         "initial errors (with --switch-lr-scale 0 the inverse phase, and "
@@ -186,6 +194,7 @@ def _check_args(args) -> Path:
             f"{'--resample' if args.resample else '--optimizer lbfgs'}: halving toward a "
             "feasible iterate needs a fixed batch and a step-size optimizer (use 0)"
         )
+    args.switch_starts = switch_starts(args, lo, hi)
     if not args.limit_margin < 1:
         raise UsageError(f"--limit-margin {args.limit_margin}: expected 0 <= M < 1")
     out = out_dir("--out", args.out)
@@ -197,6 +206,34 @@ def _check_args(args) -> Path:
                 f"--resume: no checkpoint in {out / 'checkpoint'}; run without --resume first"
             )
     return out
+
+
+def switch_starts(args, lo: float, hi: float) -> tuple[float, ...]:
+    """The switching times of ``--switch-starts`` (its help), checked against the
+    bounds ``(lo, hi)`` of ``t_s``."""
+    import numpy as np
+
+    from jaxflex.cli import UsageError
+
+    spec = args.switch_starts.strip()
+    if spec == "none":
+        return ()
+    if spec == "auto":
+        if args.switch_lr_scale == 0:
+            return ()
+        offsets = np.round(np.arange(-10, 6) * 0.1, 10)
+        return tuple(float(args.t_switch + d) for d in offsets
+                     if d != 0 and lo < args.t_switch + d < hi)
+    try:
+        times = tuple(float(x) for x in spec.split(","))
+    except ValueError:
+        raise UsageError(f"--switch-starts {spec}: expected 'auto', 'none' or comma-separated "
+                         "switching times in s") from None
+    bad = [t for t in times if not (np.isfinite(t) and lo < t < hi)]
+    if bad:
+        raise UsageError(f"--switch-starts {spec}: {bad[0]:g} s is outside ({lo:g}, {hi:g}) s; "
+                         "expected times strictly inside (0.05, 0.95) * --t-final")
+    return times
 
 
 def write_history_csv(path, history, columns) -> None:
@@ -286,7 +323,8 @@ def run(args) -> int:
         batch_size=args.batch, resample=args.resample, seed=args.seed,
         learning_rate=args.lr, switch_lr_scale=args.switch_lr_scale,
         hold_lambda_e=args.hold_lambda_e, checkpoint_every=args.checkpoint_every,
-        backtrack=args.backtrack, optimizer_name=args.optimizer,
+        backtrack=args.backtrack, switch_starts=args.switch_starts,
+        optimizer_name=args.optimizer,
     )
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
           f"the first batch: limits and normalization ...", flush=True)
@@ -294,6 +332,14 @@ def run(args) -> int:
                          limits=_LIMITS[args.limits], limit_margin=args.limit_margin,
                          tip=args.tip_term)
     untuned = tuner.untuned
+    if tuner.start_scan:
+        chosen = float(tuner.start_params.t_switch())
+        losses = [r["loss"] for r in tuner.start_scan if r["feasible"]]
+        print(f"start: t_s = {chosen:.4g} s"
+              + (f", loss {min(losses):.5g}: the lowest of the {len(losses)} feasible of "
+                 f"{len(tuner.start_scan)} switching times scored" if losses else
+                 f": none of the {len(tuner.start_scan)} switching times scored is feasible"),
+              flush=True)
     frozen_note = not_tuned_notes(args, tuner.frozen)
     for g, why in frozen_note.items():
         print(f"{g}: {why}", flush=True)
@@ -351,6 +397,7 @@ def run(args) -> int:
         steps=result.step, selected_step=result.selected_step,
         skipped_updates=result.n_skipped, tuning_wall_s=tune_s,
         optimizer=args.optimizer, holdout=holdout_summary,
+        start={"t_s": float(tuner.start_params.t_switch()), "scored": tuner.start_scan},
         robot=robot.label, config=config.as_dict(),
     )
     write_history_csv(out / "history.csv", result.history, tuning.HISTORY_COLUMNS)

@@ -164,6 +164,21 @@ class TunableParams(eqx.Module):
         t_lo, t_hi = self.t_bounds
         return t_lo + (t_hi - t_lo) * jax.nn.sigmoid(self.switch_logit)
 
+    def with_t_switch(self, t_switch: float) -> TunableParams:
+        """These gains with the switching time ``t_switch`` (s, strictly inside
+        ``t_bounds``).
+
+        Raises:
+            ValueError: ``t_switch`` not finite or outside ``t_bounds``.
+        """
+        t_lo, t_hi = self.t_bounds
+        t = float(t_switch)
+        if not (math.isfinite(t) and t_lo < t < t_hi):
+            raise ValueError(f"t_switch = {t_switch!r} s; expected strictly inside t_bounds = "
+                             f"({t_lo}, {t_hi}) s")
+        logit = _strong(_logit((t - t_lo) / (t_hi - t_lo)))
+        return eqx.tree_at(lambda p: p.switch_logit, self, logit)
+
     def gains(self) -> dict[str, Array]:
         """The constrained gains, by controller field (diagonals for the weights)."""
         out = {"lambda_e": jnp.exp(self.log_lambda_e), "t_switch": self.t_switch()}

@@ -325,6 +325,14 @@ class TuneConfig:
             (module docstring); 0 (default): the penalty alone. Needs a deterministic
             loss (``batch_size = 1`` or ``resample=False``) and a step-size optimizer
             (not ``"lbfgs"``).
+        switch_starts: other switching times to start from, s (default: none). Before
+            the first step the tuner scores the initial gains switched at ``t_switch``
+            and at each of these (one value-and-gradient each, on the evaluation batch)
+            and starts from the lowest feasible one; the objective stays that of the
+            untuned design at ``t_switch``. The loss is rough in ``t_s`` (the kick at
+            the switch rings in lightly damped modes), and a local method started at
+            ``t_switch`` stays in its basin: the starts are a global search along the
+            one parameter where that matters.
         optimizer_name: ``"adam"`` (the default optimizer) or ``"lbfgs"``
             (``optax.lbfgs`` with its zoom line search; for the deterministic loss of a
             batch of 1), used when :class:`Tuner` gets no optimizer; otherwise a label
@@ -344,6 +352,7 @@ class TuneConfig:
     hold_lambda_e: bool = False
     checkpoint_every: int = 10
     backtrack: int = 0
+    switch_starts: tuple[float, ...] = ()
     optimizer_name: str = "adam"
 
     def __post_init__(self):
@@ -386,6 +395,16 @@ class TuneConfig:
                 "L-BFGS's line search chooses its own steps"
             )
 
+        if not isinstance(self.switch_starts, tuple):
+            raise ValueError(f"switch_starts = {self.switch_starts!r}; expected a tuple of "
+                             "switching times, s")
+        lo, hi = self.bounds
+        for t in self.switch_starts:
+            if (isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer))
+                    or not (np.isfinite(t) and lo < t < hi)):
+                raise ValueError(f"switch_starts contains {t!r}; expected switching times "
+                                 f"strictly inside t_bounds = ({lo:g}, {hi:g}) s")
+
     @property
     def bounds(self) -> tuple[float, float]:
         if self.t_bounds is not None:
@@ -401,6 +420,7 @@ class TuneConfig:
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["options"] = dataclasses.asdict(self.options)
+        d["switch_starts"] = [float(t) for t in self.switch_starts]
         d["t_bounds"] = list(self.bounds)
         d["scatter"] = {k: float(getattr(self.distribution, k))
                         for k in self.distribution.__dataclass_fields__}
@@ -553,6 +573,7 @@ class Tuner:
                 "a soft penalty every iterate counts as feasible, so none is halved"
             )
         self.weights = weights
+        self.start_params, self.start_scan = self._choose_start()
         self.reset()
 
     # ------------------------------------------------------------ objective
@@ -623,16 +644,41 @@ class Tuner:
                                                 self.options)
         return {k: float(v) for k, v in terms_from_weight_gradient(weights, g_w).items()}
 
+    def _choose_start(self) -> tuple[TunableParams, list[dict]]:
+        """The start of the run: the initial gains at the feasible switching time of
+        lowest loss among ``t_switch`` and ``config.switch_starts`` (the config's
+        docstring), and the score of each candidate."""
+        if not self.config.switch_starts:
+            return self.init_params, []
+        batch = self.evaluation_batch()
+        scan, best = [], (self.init_params, np.inf)
+        candidates = [self.init_params] + [self.init_params.with_t_switch(t)
+                                           for t in self.config.switch_starts]
+        for params in candidates:
+            t_s = float(params.t_switch())
+            loss, terms, _, aux = self.value_and_grad(params, batch)
+            loss = float(loss)
+            failed = int(np.sum(np.asarray(aux["status"]) != 0))
+            feasible = bool(float(terms["limit_excess"]) <= FEASIBILITY_TOLERANCE
+                            or float(self.weights.limit_softness) > 0)
+            ok = bool(feasible and failed == 0 and np.isfinite(loss))
+            scan.append({"t_s": t_s, "loss": loss, "feasible": ok})
+            if ok and loss < best[1]:
+                best = (params, loss)
+        if not np.isfinite(best[1]):
+            return self.init_params, scan  # no candidate is feasible: the initial design
+        return best[0], scan
+
     # ------------------------------------------------------------ state
     def reset(self) -> None:
-        """Back to the initial parameters, a fresh optimizer state and step 0."""
-        self.params = self.init_params
+        """Back to the start (:attr:`start_params`), a fresh optimizer state and step 0."""
+        self.params = self.start_params
         with _optax_promotion():
             self.opt_state = self.optimizer.init(eqx.filter(self.params, eqx.is_inexact_array))
         self.step_count = 0
         self.n_skipped = 0
         self.history: list[dict] = []
-        self.best = (self.init_params, 0, np.inf)  # (params, step, loss) of the selection
+        self.best = (self.start_params, 0, np.inf)  # (params, step, loss) of the selection
         #: The last feasible iterate (None before the first) and the halvings of its
         #: update done so far (``TuneConfig.backtrack``).
         self.anchor: TunableParams | None = None
@@ -648,6 +694,7 @@ class Tuner:
             "config": self.config.as_dict(),
             "weights": self.weights.as_dict(),
             "init": _leaves_json(self.init_params),
+            "start": _leaves_json(self.start_params),
             "frozen": list(self.frozen),
             "optimizer": [str(opt_struct),
                           [list(np.shape(x)) for x in jax.tree.leaves(self.opt_state)]],
