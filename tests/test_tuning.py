@@ -620,6 +620,26 @@ def test_held_out_peaks_read_the_kick_after_the_switch():
         np.testing.assert_allclose(result.per_sample["paper"]["peak_u"][i], peaks, rtol=1e-3)
 
 
+def test_a_terminal_error_at_the_solvers_resolution_is_not_scored():
+    """The tuner's floors (``tuning.resolution_floors``): at rtol 1e-7, atol 1e-9 and 14
+    states the terminal floor is 14 (100 x 1.01e-7)^2 = 1.43e-9 m^2. Velocity feedback's
+    untuned terminal error on the paper robot (2.2e-16, the integration's own: 1.1e-18 at
+    rtol 1e-11) is below it and is left out; decoupled feedback's (5.0e-8, converged) is
+    scored."""
+    floors = tn.resolution_floors(tn.SimOptions(rtol=1e-7, atol=1e-9), 14)
+    np.testing.assert_allclose(floors["terminal"], 14 * (100 * 1.01e-7) ** 2, rtol=1e-12)
+    terms = {"tracking": 1e-27, "elastic": 2e-3, "effort": 3.3, "terminal": 2.2e-16}
+    w = tn.normalized_weights(terms, u_limit=1.0, t_from=5.0, floors=floors)
+    assert float(w.terminal) == 0.0 and float(w.tracking) == 0.0
+    assert tn.active_terms(w) == ("elastic", "effort", "limit")
+    w = tn.normalized_weights(dict(terms, terminal=5.0e-8), u_limit=1.0, t_from=5.0,
+                              floors=floors)
+    np.testing.assert_allclose(float(w.terminal), 1 / 5.0e-8, rtol=1e-12)
+    # Without floors only the fixed ACTIVE_FLOOR applies.
+    w = tn.normalized_weights(terms, u_limit=1.0, t_from=5.0)
+    assert float(w.terminal) == 1 / 2.2e-16
+
+
 def test_normalized_weights_leave_out_exact_terms():
     w = tn.normalized_weights({"tracking": 1e-28, "elastic": 2.0, "effort": 4.0,
                                "terminal": 0.5}, u_limit=1.0, t_from=5.0)

@@ -23,6 +23,7 @@ from ._loss import DEFAULT_LIMIT_WEIGHT as DEFAULT_LIMIT_WEIGHT
 from ._loss import FEASIBILITY_TOLERANCE as FEASIBILITY_TOLERANCE
 from ._loss import LIMIT_TOLERANCE as LIMIT_TOLERANCE
 from ._loss import LOSS_SOLVERS as LOSS_SOLVERS
+from ._loss import TERMINAL_RESOLUTION as TERMINAL_RESOLUTION
 from ._loss import TERMS as TERMS
 from ._loss import LossWeights as LossWeights
 from ._loss import RunningCost as RunningCost
@@ -34,6 +35,7 @@ from ._loss import loss_terms as loss_terms
 from ._loss import make_adjoint as make_adjoint
 from ._loss import normalized_weights as normalized_weights
 from ._loss import peak_inputs as peak_inputs
+from ._loss import resolution_floors as resolution_floors
 from ._loss import running_cost as running_cost
 from ._loss import simulate_with_loss as simulate_with_loss
 from ._loss import terms_from_weight_gradient as terms_from_weight_gradient

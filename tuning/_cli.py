@@ -260,6 +260,27 @@ def write_holdout_csv(path, per_sample, input_names) -> None:
                                  *[float(x) for x in rows["peak_u"][i]]])
 
 
+def not_scored_notes(args, tuner) -> dict:
+    """Why each term that the default objective leaves out is not scored (its
+    untuned value is exact, or the solver's own error: ``tuning.resolution_floors``)."""
+    import tuning
+
+    if tuner.untuned is None:
+        return {}
+    floors = tuning.resolution_floors(tuner.options, 2 * tuner.robot.n)
+    notes = {}
+    for name in ("tracking", "elastic", "effort", "terminal") + (("tip",) if args.tip_term
+                                                                  else ()):
+        if float(getattr(tuner.weights, name)) != 0:
+            continue
+        value = float(tuner.untuned["terms"][name])
+        floor = max(tuning.ACTIVE_FLOOR, floors.get(name, 0.0))
+        notes[name] = (f"not scored: the untuned design's value, {value:.3g}, is at or below "
+                       f"{floor:.3g}, what the solver resolves at rtol {args.rtol:g} (exact "
+                       "tracking, or a terminal error that is the integration's own)")
+    return notes
+
+
 def not_tuned_notes(args, frozen) -> dict:
     """Why each parameter that the run holds is not tuned (``tuned.json``'s
     ``not_tuned``): the Tuner's ``frozen`` groups, and ``t_s`` under
@@ -340,6 +361,9 @@ def run(args) -> int:
                  f"{len(tuner.start_scan)} switching times scored" if losses else
                  f": none of the {len(tuner.start_scan)} switching times scored is feasible"),
               flush=True)
+    unscored = not_scored_notes(args, tuner)
+    for name, why in unscored.items():
+        print(f"{name}: {why}", flush=True)
     frozen_note = not_tuned_notes(args, tuner.frozen)
     for g, why in frozen_note.items():
         print(f"{g}: {why}", flush=True)
@@ -387,6 +411,7 @@ def run(args) -> int:
             "scored_terms": list(tuning.active_terms(tuner.weights)),
             "untuned_terms_unweighted": None if untuned is None else untuned["terms"],
             "limits": _LIMITS_TEXT[args.limits],
+            "not_scored": unscored,
             "description": _OBJECTIVE_HELP,
         },
         not_tuned=frozen_note,

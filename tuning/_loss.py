@@ -234,10 +234,31 @@ DEFAULT_LIMIT_WEIGHT = 1e6
 #: no gain can lower and which would make its ratio noise.
 ACTIVE_FLOOR = 1e-16
 
+#: The terminal error the integration itself leaves, per state component, as a
+#: multiple of the solver's tolerance ``atol + rtol`` (states of order 1 m and 1 rad at
+#: the target): see :func:`resolution_floors`.
+TERMINAL_RESOLUTION = 100.0
+
+
+def resolution_floors(options: SimOptions, n_state: int) -> dict[str, float]:
+    """The smallest untuned term values that the solver's tolerances resolve.
+
+    The terminal error ``|x(t_f) - x*|²`` of a design that settles is the solver's own
+    error once it is below about ``n_state (TERMINAL_RESOLUTION (atol + rtol))²``: the
+    step controller holds each component's local error to about ``atol + rtol |x|``, and
+    a long run of lightly damped dynamics accumulates more. Velocity feedback on the
+    paper robot reads 2.7e-16 m² at rtol 1e-7 and 1.1e-18 at rtol 1e-11, so its ratio
+    to the untuned value would score the solver's error
+    (benchmarks/README.md, "What stops the tuner on decoupled and velocity feedback").
+    The integrals (tracking, elastic, effort, tip) are left to :data:`ACTIVE_FLOOR`.
+    """
+    return {"terminal": float(n_state) * (TERMINAL_RESOLUTION * (options.atol + options.rtol))**2}
+
 
 def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
                        limit_weight: float = DEFAULT_LIMIT_WEIGHT,
-                       limit_margin: float = 0.0, tip: bool = False) -> LossWeights:
+                       limit_margin: float = 0.0, tip: bool = False,
+                       floors: dict[str, float] | None = None) -> LossWeights:
     """The default objective: each term divided by the untuned design's own value.
 
     Args:
@@ -251,10 +272,13 @@ def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
         limit_margin: the penalty's back-off from the limits (:class:`LossWeights`).
         tip: also score the time-weighted tip deflection (:class:`LossWeights`
             ``tip``), normalized like the others; default False (weight 0).
+        floors: per term, a value at or below which the term is not scored (the
+            solver's resolution, :func:`resolution_floors`); default none.
 
     Returns:
         :class:`LossWeights` with ``w_x = 1 / untuned_x`` for every term above
-        :data:`ACTIVE_FLOOR` and ``w_x = 0`` (not scored) for the others. The untuned
+        :data:`ACTIVE_FLOOR` (or above its entry of ``floors``, e.g.
+        :func:`resolution_floors`) and ``w_x = 0`` (not scored) for the others. The untuned
         design's loss is then the number of scored terms, and each term of any other
         design is its ratio to the untuned one.
     """
@@ -268,7 +292,8 @@ def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
                 f"untuned {name} term = {value!r}; expected a finite value >= 0 (did the "
                 "untuned design fail to simulate?)"
             )
-        weights[name] = 1.0 / value if value > ACTIVE_FLOOR else 0.0
+        floor = max(ACTIVE_FLOOR, float((floors or {}).get(name, 0.0)))
+        weights[name] = 1.0 / value if value > floor else 0.0
     return LossWeights(**weights, limit=limit_weight, u_limit=u_limit, t_from=t_from,
                        limit_margin=limit_margin)
 

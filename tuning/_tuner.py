@@ -80,6 +80,7 @@ from ._loss import (
     limit_excess,
     normalized_weights,
     peak_inputs,
+    resolution_floors,
     terms_from_weight_gradient,
 )
 from ._params import TunableParams, check_stabilizer
@@ -634,7 +635,8 @@ class Tuner:
         terms = self._terms(unit, batch)
         weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
                                      limit_weight=limit_weight, limit_margin=limit_margin,
-                                     tip=tip)
+                                     tip=tip,
+                                     floors=resolution_floors(self.options, 2 * self.robot.n))
         self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
         return weights
 
