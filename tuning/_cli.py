@@ -34,15 +34,18 @@ _OBJECTIVE_HELP = (
     "The default objective scores the window [--loss-from, --t-final] (default: from "
     "the end of the reference, tau = 5 s, to 20 s): each term (tracking error, elastic "
     "energy of the links, control effort, final state error) is divided by the untuned "
-    "design's own value, so the untuned design scores the number of its non-zero terms "
-    "(4 for composite; 3 for decoupled and velocity feedback, whose tracking is exact) "
-    "and each term reads as a ratio to it; --tip-term adds the time-weighted tip "
+    "design's own value, so the untuned design scores the number of its scored terms "
+    "and each term reads as a ratio to it; a term whose untuned value the solver does "
+    "not resolve is left out (4 terms for composite; 3 for decoupled feedback, whose "
+    "tracking is exact; 2 for velocity feedback, whose final state error at rtol 1e-7 "
+    "is the integration's own); --tip-term adds the time-weighted tip "
     "deflection, normalized the same way. The actuator limits (--limits untuned) are "
     "the untuned design's own peak |u_k| over the whole maneuver, on each maneuver of "
     "the batch its own; their penalty covers the whole horizon, and the result is the "
     "best iterate that never exceeded them. "
     "lambda_e is tuned only when some maneuver of the batch starts off its reference "
-    "(--batch > 1): on the nominal maneuver tracking is exact and its gradient is zero."
+    "(--batch > 1): on the nominal maneuver tracking is exact and its gradient is zero. "
+    "The run starts from the best feasible of the switching times of --switch-starts."
 )
 
 

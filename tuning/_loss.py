@@ -40,7 +40,7 @@ amplitude. It is off (weight 0) unless asked for: the paper's design does not sc
 
 The default objective (:func:`normalized_weights`, which :class:`tuning.Tuner` uses
 unless given weights) divides each term by the untuned design's own value, so that
-the untuned design scores exactly the number of its non-zero terms and every term of
+the untuned design scores exactly the number of its scored terms and every term of
 the breakdown reads as a ratio to it.
 
 Every term is linear in its weight, so ``∂L/∂w_x`` is the unweighted term itself: the
