@@ -21,6 +21,12 @@ evaluation (a step of the run). After ``K`` the penalty's gradient takes over as
 without backtracking. The optimizer state stays that of the anchor's update while it
 halves, so Adam's moments never see the penalty's gradient of a rejected point.
 
+With ``TuneConfig.switch_starts`` the run does not start at the initial switching
+time but at the best of several: before the first step the initial gains are scored
+switched at ``t_switch`` and at each start, and the run begins from the feasible one
+of lowest loss (the objective stays the untuned design's at ``t_switch``). The loss is
+rough in ``t_s``, and a local method stays in the basin it starts in.
+
 An update whose loss or gradient is not finite (a sample whose simulation failed, a
 NaN) is skipped: the parameters and optimizer state stay as they were, the count goes
 up and a log line says so.
@@ -488,6 +494,15 @@ class Tuner:
         line_search: whether ``optimizer`` is a line-search method whose ``update``
             takes ``value``, ``grad`` and ``value_fn`` (``optax.lbfgs``); default: when
             ``config.optimizer_name == "lbfgs"``.
+
+    Attributes (besides the arguments):
+        init_params: the initial gains (``init``), whose simulation sets the default
+            objective.
+        start_params: where the run starts: ``init_params``, or with
+            ``config.switch_starts`` the same gains at the feasible switching time of
+            lowest loss.
+        start_scan: one dict (``t_s``, ``loss``, ``feasible``) per switching time
+            scored for the start (empty without ``config.switch_starts``).
 
     Raises:
         ValueError: unknown stabilizer, negative weights, an empty batch, sizes that
