@@ -259,8 +259,7 @@ def test_switching_time_gradient_before_the_end_of_the_reference(closed_loop):
     clipped onto ``tau`` then hands ``-1 / (tau - t_k)`` times every later step's size
     to the gradient, which multiplies the solver's local error. Measured here: 4.7e-3
     and 1.2e-2 relative at t_s = 1.8 and 1.9 s with the sizes differentiated, 4.5e-6
-    and 3.0e-5 with them detached (on the paper robot, 22464 against a central
-    difference of 1.4)."""
+    and 3.0e-5 with them detached (the paper robot: benchmarks/bench_switch_gradient.py)."""
     robot, maneuver, weights = tiny_problem()
     _, value_and_grad, _, _ = closed_loop("decoupled")
     batch = make_batch(robot, maneuver, 1)

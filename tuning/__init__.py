@@ -38,6 +38,7 @@ from ._loss import peak_inputs as peak_inputs
 from ._loss import resolution_floors as resolution_floors
 from ._loss import running_cost as running_cost
 from ._loss import simulate_with_loss as simulate_with_loss
+from ._loss import term_floor as term_floor
 from ._loss import terms_from_weight_gradient as terms_from_weight_gradient
 from ._params import GROUPS as GROUPS
 from ._params import TUNABLE_STABILIZERS as TUNABLE_STABILIZERS

@@ -270,14 +270,13 @@ def not_scored_notes(args, tuner) -> dict:
 
     if tuner.untuned is None:
         return {}
-    floors = tuning.resolution_floors(tuner.options, 2 * tuner.robot.n)
     notes = {}
     for name in ("tracking", "elastic", "effort", "terminal") + (("tip",) if args.tip_term
                                                                   else ()):
         if float(getattr(tuner.weights, name)) != 0:
             continue
         value = float(tuner.untuned["terms"][name])
-        floor = max(tuning.ACTIVE_FLOOR, floors.get(name, 0.0))
+        floor = tuning.term_floor(name, tuner.untuned["floors"])
         notes[name] = (f"not scored: the untuned design's value, {value:.3g}, is at or below "
                        f"{floor:.3g}, what the solver resolves at rtol {args.rtol:g} (exact "
                        "tracking, or a terminal error that is the integration's own)")

@@ -255,6 +255,13 @@ def resolution_floors(options: SimOptions, n_state: int) -> dict[str, float]:
     return {"terminal": float(n_state) * (TERMINAL_RESOLUTION * (options.atol + options.rtol))**2}
 
 
+def term_floor(name: str, floors: dict[str, float] | None = None) -> float:
+    """The untuned value at or below which :func:`normalized_weights` leaves the term
+    ``name`` out: :data:`ACTIVE_FLOOR`, or its entry of ``floors`` where that is
+    higher."""
+    return max(ACTIVE_FLOOR, float((floors or {}).get(name, 0.0)))
+
+
 def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
                        limit_weight: float = DEFAULT_LIMIT_WEIGHT,
                        limit_margin: float = 0.0, tip: bool = False,
@@ -292,8 +299,7 @@ def normalized_weights(untuned_terms: dict, *, u_limit, t_from: float,
                 f"untuned {name} term = {value!r}; expected a finite value >= 0 (did the "
                 "untuned design fail to simulate?)"
             )
-        floor = max(ACTIVE_FLOOR, float((floors or {}).get(name, 0.0)))
-        weights[name] = 1.0 / value if value > floor else 0.0
+        weights[name] = 1.0 / value if value > term_floor(name, floors) else 0.0
     return LossWeights(**weights, limit=limit_weight, u_limit=u_limit, t_from=t_from,
                        limit_margin=limit_margin)
 

@@ -62,6 +62,11 @@ def _logit(x):
     return math.log(x) - math.log1p(-x)
 
 
+def _switch_logit(t_s: float, t_lo: float, t_hi: float):
+    """The logit ``s`` of the switching time: ``t_s = t_lo + (t_hi - t_lo) sigmoid(s)``."""
+    return _strong(_logit((t_s - t_lo) / (t_hi - t_lo)))
+
+
 def _strong(x):
     """A float64 array that is not weakly typed: a weak leaf (``jnp.asarray(1.0)``) would
     become strong after one optimizer update and make ``jit`` compile everything again."""
@@ -133,7 +138,7 @@ class TunableParams(eqx.Module):
         groups = GROUPS[stab]
         return cls(
             log_lambda_e=log_pos("lambda_e", controller.lambda_e),
-            switch_logit=_strong(_logit((t_s - t_lo) / (t_hi - t_lo))),
+            switch_logit=_switch_logit(t_s, t_lo, t_hi),
             log_q=log_diag("Q", controller.Q) if "Q" in groups else None,
             log_r=log_diag("R", controller.R) if "R" in groups else None,
             log_qf=log_diag("Q_f", controller.Q_f) if "Q_f" in groups else None,
@@ -176,8 +181,7 @@ class TunableParams(eqx.Module):
         if not (math.isfinite(t) and t_lo < t < t_hi):
             raise ValueError(f"t_switch = {t_switch!r} s; expected strictly inside t_bounds = "
                              f"({t_lo}, {t_hi}) s")
-        logit = _strong(_logit((t - t_lo) / (t_hi - t_lo)))
-        return eqx.tree_at(lambda p: p.switch_logit, self, logit)
+        return eqx.tree_at(lambda p: p.switch_logit, self, _switch_logit(t, t_lo, t_hi))
 
     def gains(self) -> dict[str, Array]:
         """The constrained gains, by controller field (diagonals for the weights)."""

@@ -648,11 +648,12 @@ class Tuner:
         # The cost does not choose the solver's steps (jaxflex.simulate), so the weights
         # do not move the steps: normalized, each untuned term is 1 to round-off.
         terms = self._terms(unit, batch)
+        floors = resolution_floors(self.options, 2 * self.robot.n)
         weights = normalized_weights(terms, u_limit=u_limit, t_from=t_from,
                                      limit_weight=limit_weight, limit_margin=limit_margin,
-                                     tip=tip,
-                                     floors=resolution_floors(self.options, 2 * self.robot.n))
-        self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from)}
+                                     tip=tip, floors=floors)
+        self.untuned = {"peak_u": u_limit.tolist(), "terms": terms, "t_from": float(t_from),
+                        "floors": floors}
         return weights
 
     def _terms(self, weights: LossWeights, batch: jf.Sample) -> dict:
@@ -660,6 +661,14 @@ class Tuner:
         (_, _), (_, g_w) = batch_value_and_grad((self.init_params, weights), batch,
                                                 self.options)
         return {k: float(v) for k, v in terms_from_weight_gradient(weights, g_w).items()}
+
+    def _feasible(self, terms: dict) -> bool:
+        """Whether the terms of a value-and-gradient come from runs within the limits:
+        the check over the limits themselves (:func:`tuning.limit_excess`) at most
+        :data:`tuning.FEASIBILITY_TOLERANCE`. A soft (softplus) penalty is never
+        exactly 0: under it the penalty alone holds the limits, and every point counts."""
+        return bool(float(terms["limit_excess"]) <= FEASIBILITY_TOLERANCE
+                    or float(self.weights.limit_softness) > 0)
 
     def _choose_start(self) -> tuple[TunableParams, list[dict]]:
         """The start of the run: the initial gains at the feasible switching time of
@@ -676,9 +685,7 @@ class Tuner:
             loss, terms, _, aux = self.value_and_grad(params, batch)
             loss = float(loss)
             failed = int(np.sum(np.asarray(aux["status"]) != 0))
-            feasible = bool(float(terms["limit_excess"]) <= FEASIBILITY_TOLERANCE
-                            or float(self.weights.limit_softness) > 0)
-            ok = bool(feasible and failed == 0 and np.isfinite(loss))
+            ok = bool(self._feasible(terms) and failed == 0 and np.isfinite(loss))
             scan.append({"t_s": t_s, "loss": loss, "feasible": ok})
             if ok and loss < best[1]:
                 best = (params, loss)
@@ -776,10 +783,7 @@ class Tuner:
             loss, terms, grads, aux = self.value_and_grad(self.params, batch)
             losses = np.asarray(aux["losses"])
             n_failed = int(np.sum(np.asarray(aux["status"]) != 0))
-            # The check over the limits themselves (tuning.limit_excess); a soft
-            # (softplus) penalty is never exactly 0: it alone holds the limits.
-            feasible = (float(terms["limit_excess"]) <= FEASIBILITY_TOLERANCE
-                        or float(self.weights.limit_softness) > 0)
+            feasible = self._feasible(terms)
         gnorm = float(np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in jax.tree.leaves(grads))))
         loss_f = float(loss)
         finite = np.isfinite(loss_f) and np.isfinite(gnorm)
