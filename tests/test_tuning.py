@@ -413,6 +413,110 @@ def test_the_run_starts_from_the_lowest_switching_start():
     np.testing.assert_allclose(row["loss"], best["loss"], rtol=1e-12)
 
 
+def test_a_steering_margin_steps_on_the_backed_off_penalty_and_reports_the_objective():
+    """Under ``steering_margin`` the gradient is the loss's with the penalty backed off
+    (``LossWeights.limit_margin``), while the loss and its terms are the objective's:
+    the same, to round-off, as a tuner without the margin."""
+    robot, maneuver, weights = tiny_problem()
+    hinge = weights.replace(limit_softness=0.0)
+    plain = tn.Tuner(robot, maneuver, config(), weights=hinge)
+    steered = tn.Tuner(robot, maneuver, config(steering_margin=0.05), weights=hinge)
+    assert steered.weights is hinge
+    batch, params = plain.evaluation_batch(), plain.init_params
+    loss0, terms0, g0, _ = plain.value_and_grad(params, batch)
+    loss1, terms1, g1, _ = steered.value_and_grad(params, batch)
+    assert float(terms0["limit"]) > 0  # the tiny problem's limits clip the link actuators
+    np.testing.assert_allclose(float(loss1), float(loss0), rtol=1e-9)
+    for name in (*tn.TERMS, "limit_excess"):
+        np.testing.assert_allclose(float(terms1[name]), float(terms0[name]), rtol=1e-9,
+                                   atol=1e-14, err_msg=name)
+    assert float(terms0["steering_limit"]) == float(terms0["limit"])
+    assert float(terms1["steering_limit"]) > 1.1 * float(terms0["limit"])
+    (_, _), (g_ref, _) = tn.batch_value_and_grad((params, hinge.replace(limit_margin=0.05)),
+                                                 batch, OPTIONS)
+    for a, b, c in zip(jax.tree.leaves(g1), jax.tree.leaves(g_ref), jax.tree.leaves(g0)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=0)
+    assert not all(np.allclose(a, c) for a, c in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)))
+    with pytest.raises(ValueError, match="limit_softness = 0.05"):
+        tn.Tuner(robot, maneuver, config(steering_margin=0.05), weights=weights)
+    with pytest.raises(ValueError, match="limit_margin = 0.01"):
+        tn.Tuner(robot, maneuver, config(steering_margin=0.05),
+                 weights=hinge.replace(limit_margin=0.01))
+
+
+def test_the_cosine_schedule_takes_adams_steps_down_to_its_floor():
+    """On a constant gradient Adam's step on the unit direction is its step size: it
+    falls along the half cosine from ``learning_rate`` to ``lr_floor`` times it over
+    ``steps`` updates and stays there (the switching logit's at a tenth of it)."""
+    robot, _, _ = tiny_problem()
+    params = tn.TunableParams.paper(robot, "velocity", T_SWITCH, T_BOUNDS)
+    grads = jax.tree.map(jnp.ones_like, params)
+    lr, steps, floor = 0.1, 10, 0.05
+    opt = tn.default_optimizer(lr, 0.1, schedule="cosine", steps=steps, lr_floor=floor)
+    with jax.numpy_dtype_promotion("standard"):
+        state = opt.init(params)
+        seen = []
+        for _ in range(steps + 3):
+            updates, state = opt.update(grads, state, params)
+            seen.append((float(updates.log_velocity_gain), float(updates.switch_logit)))
+    k = np.arange(steps + 3)
+    want = lr * ((1 - floor) * 0.5 * (1 + np.cos(np.pi * np.minimum(k, steps) / steps)) + floor)
+    np.testing.assert_allclose([-a for a, _ in seen], want, rtol=1e-6)
+    np.testing.assert_allclose([-b for _, b in seen], 0.1 * want, rtol=1e-6)
+    with pytest.raises(ValueError, match="schedule = 'linear'"):
+        tn.default_optimizer(lr, schedule="linear")
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("lr_schedule", "linear", "lr_schedule = 'linear'"),
+    ("schedule_steps", 0, "schedule_steps = 0"),
+    ("lr_floor", 0.0, "lr_floor = 0.0"),
+    ("lr_floor", 1.5, "lr_floor = 1.5"),
+    ("steering_margin", 1.0, "steering_margin = 1.0"),
+    ("steering_margin", -0.1, "steering_margin = -0.1"),
+])
+def test_bad_schedules_and_steering_margins_are_refused(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        config(**{field: value})
+    with pytest.raises(ValueError, match="steering_margin = 0.01 with optimizer_name='lbfgs'"):
+        config(steering_margin=0.01, optimizer_name="lbfgs")
+
+
+def test_the_cli_steers_inside_the_limits_on_a_cosine_schedule(tmp_path, monkeypatch, capsys):
+    """``jaxflex tune``'s defaults: a cosine over --decay-steps and a steering margin
+    of 0.005, which gives way to --limit-margin and to L-BFGS; two margins at once
+    are refused with one line, before anything is simulated."""
+    from jaxflex.cli import main
+    from tuning._cli import DEFAULT_STEERING_MARGIN
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(robot, maneuver, config, **kwargs):
+        seen["config"], seen["kwargs"] = config, kwargs
+        raise Stop
+
+    monkeypatch.setattr(tn, "Tuner", capture)
+    for extra, want in (([], ("cosine", 100, DEFAULT_STEERING_MARGIN)),
+                        (["--lr-schedule", "constant", "--decay-steps", "7"],
+                         ("constant", 7, DEFAULT_STEERING_MARGIN)),
+                        (["--limit-margin", "0.02"], ("cosine", 100, 0.0)),
+                        (["--optimizer", "lbfgs"], ("cosine", 100, 0.0)),
+                        (["--steering-margin", "0.01"], ("cosine", 100, 0.01))):
+        with pytest.raises(Stop):
+            main(["tune", "--quiet", "--out", str(tmp_path), *extra])
+        c = seen["config"]
+        assert (c.lr_schedule, c.schedule_steps, c.steering_margin) == want, extra
+    assert seen["kwargs"]["limit_margin"] == 0.0
+    for extra in (["--steering-margin", "0.01", "--limit-margin", "0.02"],
+                  ["--steering-margin", "1"]):
+        assert main(["tune", *extra, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--steering-margin" in err[0], err
+
+
 def test_the_cli_says_why_each_held_parameter_is_not_tuned():
     from types import SimpleNamespace
 

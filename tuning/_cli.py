@@ -29,6 +29,10 @@ _LIMITS_TEXT = {"untuned": "the untuned design's own peak |u_k| on each maneuver
                 "pooled": "the untuned design's largest peak |u_k| over the batch",
                 "none": "none"}
 _MAX_HOLDOUT = 10**6
+#: --steering-margin's default: the smallest back-off of those measured at which the
+#: decoupled run's last iterates stay inside the limits (benchmarks/README.md, "the
+#: steering margin").
+DEFAULT_STEERING_MARGIN = 0.005
 
 _OBJECTIVE_HELP = (
     "The default objective scores the window [--loss-from, --t-final] (default: from "
@@ -106,7 +110,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "within (0.05, 0.95) * t_final")
     parser.add_argument("--lr", type=positive, default=0.05,
                         metavar="RATE", help="Adam step size, in log-gain units (0.05 = about "
-                        "5%% per step)")
+                        "5%% per step); under --lr-schedule cosine, the first step's")
+    parser.add_argument("--lr-schedule", choices=("cosine", "constant"), default="cosine",
+                        help="cosine: the step size falls along a half cosine from --lr to "
+                        "0.05 --lr over the first --decay-steps steps and stays there, so "
+                        "that the last iterates settle on the optimum instead of orbiting "
+                        "it one step away; constant: --lr throughout")
+    parser.add_argument("--decay-steps", type=int_in_range(1, _MAX_STEPS), default=100,
+                        metavar="N", help="steps over which --lr-schedule cosine decays (a "
+                        "run resumed past them goes on at the last step size)")
     parser.add_argument("--switch-lr-scale", type=finite_float(0), default=0.1, metavar="F",
                         help="factor on Adam's steps of the switching time (0.1: about 0.1 "
                         "of a gain's relative step; 0: t_s stays at --t-switch)")
@@ -137,7 +149,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="relative back-off of the penalty from the limits where the gains "
                         "act (from the switch, or --loss-from if earlier): it holds |u_k| to "
                         "(1 - M) times the limit there, while the selection still tests the "
-                        "limits themselves")
+                        "limits themselves; it is part of the objective, which then charges "
+                        "the untuned design for its peaks above (1 - M) times them")
+    parser.add_argument("--steering-margin", type=finite_float(0), default=None, metavar="M",
+                        help="relative back-off of the penalty that Adam steps on (from the "
+                        "switch on), outside the objective: the reported loss, the "
+                        "feasibility test and the selection stay on the limits themselves. "
+                        "A penalty's minimum lies just outside its limits, so iterates "
+                        "riding the limits break them; with the margin they ride a boundary "
+                        "inside. Default 0.005, or 0 with --limit-margin > 0 or --optimizer "
+                        "lbfgs")
     parser.add_argument("--backtrack", type=int_in_range(0, 30), default=0, metavar="K",
                         help="treat the limits as a constraint too: a step that lands outside "
                         "them is halved toward the last feasible iterate, up to K times "
@@ -200,6 +221,17 @@ def _check_args(args) -> Path:
     args.switch_starts = switch_starts(args, lo, hi)
     if not args.limit_margin < 1:
         raise UsageError(f"--limit-margin {args.limit_margin}: expected 0 <= M < 1")
+    if args.steering_margin is None:
+        args.steering_margin = (0.0 if args.limit_margin > 0 or args.optimizer == "lbfgs"
+                                else DEFAULT_STEERING_MARGIN)
+    if not args.steering_margin < 1:
+        raise UsageError(f"--steering-margin {args.steering_margin}: expected 0 <= M < 1")
+    if args.steering_margin and (args.limit_margin or args.optimizer == "lbfgs"):
+        raise UsageError(
+            f"--steering-margin {args.steering_margin} with "
+            + (f"--limit-margin {args.limit_margin}: use one margin (0 for the other)"
+               if args.limit_margin else "--optimizer lbfgs: a line search steps on the "
+               "loss it reports (use 0)"))
     out = out_dir("--out", args.out)
     if args.resume:
         from tuning import checkpoint_exists
@@ -347,7 +379,8 @@ def run(args) -> int:
         learning_rate=args.lr, switch_lr_scale=args.switch_lr_scale,
         hold_lambda_e=args.hold_lambda_e, checkpoint_every=args.checkpoint_every,
         backtrack=args.backtrack, switch_starts=args.switch_starts,
-        optimizer_name=args.optimizer,
+        lr_schedule=args.lr_schedule, schedule_steps=args.decay_steps,
+        steering_margin=args.steering_margin, optimizer_name=args.optimizer,
     )
     print(f"simulating the untuned design ({args.stabilizer}, t_s = {args.t_switch} s) on "
           f"the first batch: limits and normalization ...", flush=True)

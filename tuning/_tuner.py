@@ -95,7 +95,8 @@ logger = logging.getLogger("tuning")
 
 #: Columns of the history (history.csv), in order.
 HISTORY_COLUMNS = ("step", "loss", "loss_nominal", *TERMS, "limit_excess", "feasible",
-                   "grad_norm", "t_switch", "n_failed", "skipped", "backtrack", "time_s")
+                   "grad_norm", "t_switch", "n_failed", "skipped", "backtrack", "time_s",
+                   "steering_limit")
 
 
 def draw_batch(robot: jf.Robot, maneuver: jf.Maneuver, size: int, *, seed: int = 0,
@@ -218,7 +219,8 @@ def scale_by_group(scales: dict[str, float]) -> optax.GradientTransformation:
     return optax.GradientTransformation(init, update)
 
 
-def default_optimizer(learning_rate: float, switch_scale: float = 0.1):
+def default_optimizer(learning_rate: float, switch_scale: float = 0.1, *,
+                      schedule: str = "constant", steps: int = 100, lr_floor: float = 0.05):
     """Adam on the gradient's direction, with the switching time's steps scaled.
 
     The gradient is first divided by its norm. A step that crosses an actuator limit
@@ -230,10 +232,27 @@ def default_optimizer(learning_rate: float, switch_scale: float = 0.1):
     log-gains that is a relative change of the gain; for the logit ``s`` of ``t_s`` it
     is ``0.25 (t_hi - t_lo) learning_rate`` s, e.g. 0.1 s per step at 0.05 and a 9 s
     range: too coarse for a loss whose inputs jump at ``t_s``, hence ``switch_scale``.
+
+    With ``schedule="cosine"`` the step size falls from ``learning_rate`` to
+    ``lr_floor * learning_rate`` along a half cosine over ``steps`` updates and stays
+    there (``optax.cosine_decay_schedule``). Adam's steps on the unit direction keep
+    their size wherever the loss is flat or its minimum lies on a limit, so with a
+    constant step size the iterates orbit the optimum at a distance of about one
+    step; the decay brings them to it.
     """
+    if schedule == "cosine":
+        rate = optax.cosine_decay_schedule(learning_rate, steps, alpha=lr_floor)
+    elif schedule == "constant":
+        rate = learning_rate
+    else:
+        raise ValueError(f"schedule = {schedule!r}; expected one of {LR_SCHEDULES}")
     return optax.chain(optax.normalize_by_update_norm(scale_factor=1.0),
-                       optax.adam(learning_rate),
+                       optax.adam(rate),
                        scale_by_group({"switch_logit": switch_scale}))
+
+
+#: Step-size schedules of the default optimizer (:func:`default_optimizer`).
+LR_SCHEDULES = ("constant", "cosine")
 
 
 #: optax's transformations mix their int32 step counts with float decay rates, which
@@ -319,7 +338,14 @@ class TuneConfig:
             and the per-sample limits of the default objective need.
         seed: seed of the Monte Carlo stream the batches are drawn from.
         learning_rate: Adam's step size (used when no optimizer is given), in units of
-            the log-gains (0.05 = about 5% per step).
+            the log-gains (0.05 = about 5% per step); with ``lr_schedule="cosine"``, its
+            first step size.
+        lr_schedule: ``"constant"`` (default) or ``"cosine"``: the default optimizer's
+            step size falls along a half cosine to ``lr_floor * learning_rate`` over
+            ``schedule_steps`` updates (:func:`default_optimizer`). ``jaxflex tune``
+            uses ``"cosine"`` over its ``--steps``.
+        schedule_steps: the updates over which the cosine decays (default 100).
+        lr_floor: the cosine's last step size as a fraction of the first (default 0.05).
         switch_lr_scale: factor on the steps of the switching time's logit in the
             default optimizer (:func:`default_optimizer`). Default 0.1; 0 keeps
             ``t_s`` at ``t_switch`` (the gains alone are tuned).
@@ -340,6 +366,17 @@ class TuneConfig:
             the switch rings in lightly damped modes), and a local method started at
             ``t_switch`` stays in its basin: the starts are a global search along the
             one parameter where that matters.
+        steering_margin: relative back-off of the penalty that the optimizer steps on,
+            in [0, 1) (default 0). The gradient is that of the objective with its limit
+            penalty holding the inputs to ``(1 - steering_margin) L_k`` from the switch
+            on (``LossWeights.limit_margin``), while the loss that is reported, the
+            feasibility test and the selected iterate stay those of the objective and
+            its limits ``L_k``. A penalty's minimum lies outside its limits (there its
+            gradient balances the objective's), so iterates that ride the penalty's own
+            boundary break it; with a margin they ride a boundary inside the limits,
+            and the objective's value of the untuned design stays the count of its
+            terms. Needs weights without a margin of their own and with the hinge
+            (``limit_margin = 0``, ``limit_softness = 0``). ``jaxflex tune`` uses 0.005.
         optimizer_name: ``"adam"`` (the default optimizer) or ``"lbfgs"``
             (``optax.lbfgs`` with its zoom line search; for the deterministic loss of a
             batch of 1), used when :class:`Tuner` gets no optimizer; otherwise a label
@@ -360,6 +397,10 @@ class TuneConfig:
     checkpoint_every: int = 10
     backtrack: int = 0
     switch_starts: tuple[float, ...] = ()
+    lr_schedule: str = "constant"
+    schedule_steps: int = 100
+    lr_floor: float = 0.05
+    steering_margin: float = 0.0
     optimizer_name: str = "adam"
 
     def __post_init__(self):
@@ -400,6 +441,26 @@ class TuneConfig:
             raise ValueError(
                 f"backtrack = {self.backtrack} with optimizer_name='lbfgs'; expected 0: "
                 "L-BFGS's line search chooses its own steps"
+            )
+
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule = {self.lr_schedule!r}; expected one of "
+                             f"{LR_SCHEDULES}")
+        if (not isinstance(self.schedule_steps, (int, np.integer))
+                or isinstance(self.schedule_steps, bool) or self.schedule_steps < 1):
+            raise ValueError(f"schedule_steps = {self.schedule_steps!r}; expected an integer "
+                             ">= 1 (the updates over which the step size decays)")
+        if not (np.isfinite(self.lr_floor) and 0 < self.lr_floor <= 1):
+            raise ValueError(f"lr_floor = {self.lr_floor!r}; expected a fraction of the first "
+                             "step size in (0, 1]")
+        if not (np.isfinite(self.steering_margin) and 0 <= self.steering_margin < 1):
+            raise ValueError(f"steering_margin = {self.steering_margin!r}; expected a relative "
+                             "back-off in [0, 1)")
+        if self.steering_margin and self.optimizer_name == "lbfgs":
+            raise ValueError(
+                f"steering_margin = {self.steering_margin} with optimizer_name='lbfgs'; "
+                "expected 0: L-BFGS's line search needs the loss it steps on, and it "
+                "selects no iterate"
             )
 
         if not isinstance(self.switch_starts, tuple):
@@ -543,7 +604,9 @@ class Tuner:
             if config.optimizer_name == "lbfgs":
                 optimizer = optax.lbfgs()
             elif config.optimizer_name == "adam":
-                optimizer = default_optimizer(config.learning_rate, config.switch_lr_scale)
+                optimizer = default_optimizer(
+                    config.learning_rate, config.switch_lr_scale, schedule=config.lr_schedule,
+                    steps=config.schedule_steps, lr_floor=config.lr_floor)
             else:
                 raise ValueError(
                     f"config.optimizer_name = {config.optimizer_name!r} with no optimizer "
@@ -588,7 +651,19 @@ class Tuner:
                 f"{float(weights.limit_softness)!r}; expected the hinge (softness 0): under "
                 "a soft penalty every iterate counts as feasible, so none is halved"
             )
+        if config.steering_margin and (float(weights.limit_margin) > 0
+                                       or float(weights.limit_softness) > 0):
+            raise ValueError(
+                f"config.steering_margin = {config.steering_margin} with weights.limit_margin "
+                f"= {float(weights.limit_margin)!r} and limit_softness = "
+                f"{float(weights.limit_softness)!r}; expected both 0: the steering margin "
+                "backs off the objective's own hinge at its limits (use one margin)"
+            )
         self.weights = weights
+        #: The weights whose gradient the optimizer steps on: the objective's, with the
+        #: limit penalty backed off by ``config.steering_margin`` (the config's docstring).
+        self.steering_weights = (weights.replace(limit_margin=config.steering_margin)
+                                 if config.steering_margin else weights)
         self.start_params, self.start_scan = self._choose_start()
         self.reset()
 
@@ -732,13 +807,24 @@ class Tuner:
 
     # ------------------------------------------------------------ evaluation
     def value_and_grad(self, params: TunableParams, batch: jf.Sample):
-        """``(loss, terms, grad_params, aux)`` of the batch (one compiled gradient)."""
+        """``(loss, terms, grad_params, aux)`` of the batch (one compiled gradient).
+
+        The gradient is the steering loss's (:attr:`steering_weights`); the loss and
+        its terms are the objective's. Under a steering margin the two differ only in
+        the limit penalty: the objective's, at the limits themselves with the hinge,
+        is ``weights.limit`` times the check integral, which the same gradient gives
+        (:func:`tuning.limit_excess`); ``terms["steering_limit"]`` is the penalty
+        stepped on, and ``aux["losses"]`` are the per-sample steering losses."""
         (loss, aux), (g_params, g_weights) = batch_value_and_grad(
-            (params, self.weights), batch, self.options
+            (params, self.steering_weights), batch, self.options
         )
         g_params = _zero_frozen(g_params, self.frozen)
-        terms = terms_from_weight_gradient(self.weights, g_weights)
+        terms = terms_from_weight_gradient(self.steering_weights, g_weights)
         terms["limit_excess"] = limit_excess(g_weights)
+        terms["steering_limit"] = terms["limit"]
+        if self.steering_weights is not self.weights:
+            terms["limit"] = self.weights.limit * terms["limit_excess"]
+            loss = loss - terms["steering_limit"] + terms["limit"]
         return loss, terms, g_params, aux
 
     def evaluate(self, params: TunableParams | None = None) -> dict:
@@ -761,22 +847,24 @@ class Tuner:
         """One optimizer step; returns its history row.
 
         The row's losses and terms are those of the parameters before the update: the
-        batch mean (``loss``, the terms) and the nominal sample's (``loss_nominal``);
-        ``limit_excess`` is the check integral over the limits themselves
+        batch mean of the objective (``loss``, the terms) and the nominal sample's loss
+        (``loss_nominal``; in a batch of several under a steering margin, its steering
+        loss); ``limit_excess`` is the check integral over the limits themselves
         (:func:`tuning.limit_excess`) and ``feasible`` whether it is at most
         :data:`tuning.FEASIBILITY_TOLERANCE` (every iterate is feasible under a soft
-        penalty); ``t_switch`` is after
-        the update. With a line-search optimizer the terms are not computed (NaN).
+        penalty); ``steering_limit`` is the penalty the optimizer steps on (the
+        ``limit`` term without a steering margin); ``t_switch`` is after the update.
+        With a line-search optimizer the terms are not computed (NaN).
         """
         t0 = time.perf_counter()
         batch = self.batch(self.step_count)
         before = self.params
         if self.line_search:
             params, opt_state, loss, grads = _line_search_step(
-                self.optimizer, self.params, self.opt_state, batch, self.weights, self.options,
-                self.frozen)
+                self.optimizer, self.params, self.opt_state, batch, self.steering_weights,
+                self.options, self.frozen)
             losses = None
-            terms = {k: np.nan for k in (*TERMS, "limit_excess")}
+            terms = {k: np.nan for k in (*TERMS, "limit_excess", "steering_limit")}
             n_failed = 0
             feasible = False
         else:
@@ -814,7 +902,8 @@ class Tuner:
         self._select(before, loss_f, feasible and finite)
         self.step_count += 1
         row = {"step": self.step_count, "loss": loss_f,
-               "loss_nominal": loss_f if losses is None else float(losses[0]),
+               "loss_nominal": loss_f if losses is None or losses.size == 1
+               else float(losses[0]),
                **{k: float(v) for k, v in terms.items()}, "feasible": int(feasible),
                "grad_norm": gnorm, "t_switch": float(self.params.t_switch()),
                "n_failed": n_failed, "skipped": int(not finite), "backtrack": int(backtrack),
