@@ -27,6 +27,14 @@ switched at ``t_switch`` and at each start, and the run begins from the feasible
 of lowest loss (the objective stays the untuned design's at ``t_switch``). The loss is
 rough in ``t_s``, and a local method stays in the basin it starts in.
 
+With ``TuneConfig.steering_margin = M > 0`` the optimizer steps on the gradient of the
+loss whose limit penalty is backed off to ``(1 - M)`` times the limits from the switch
+on, while every loss the tuner reports, its feasibility test and its selection are the
+objective's (:meth:`Tuner.value_and_grad`). A penalty's minimum lies just outside its
+boundary; with the margin the iterates that rest on the steered penalty's minimum lie
+inside the limits. ``TuneConfig.lr_schedule = "cosine"`` brings them to rest: Adam on
+the gradient's direction otherwise keeps its step size and orbits the minimum.
+
 An update whose loss or gradient is not finite (a sample whose simulation failed, a
 NaN) is skipped: the parameters and optimizer state stay as they were, the count goes
 up and a log line says so.
@@ -660,10 +668,6 @@ class Tuner:
                 "backs off the objective's own hinge at its limits (use one margin)"
             )
         self.weights = weights
-        #: The weights whose gradient the optimizer steps on: the objective's, with the
-        #: limit penalty backed off by ``config.steering_margin`` (the config's docstring).
-        self.steering_weights = (weights.replace(limit_margin=config.steering_margin)
-                                 if config.steering_margin else weights)
         self.start_params, self.start_scan = self._choose_start()
         self.reset()
 
@@ -806,6 +810,13 @@ class Tuner:
         return (self.params if params is None else params).to_controller(self.robot)
 
     # ------------------------------------------------------------ evaluation
+    @property
+    def steering_weights(self) -> LossWeights:
+        """The weights whose gradient the optimizer steps on: the objective's, with the
+        limit penalty backed off by ``config.steering_margin`` (the config's docstring)."""
+        margin = self.config.steering_margin
+        return self.weights.replace(limit_margin=margin) if margin else self.weights
+
     def value_and_grad(self, params: TunableParams, batch: jf.Sample):
         """``(loss, terms, grad_params, aux)`` of the batch (one compiled gradient).
 
@@ -813,18 +824,22 @@ class Tuner:
         its terms are the objective's. Under a steering margin the two differ only in
         the limit penalty: the objective's, at the limits themselves with the hinge,
         is ``weights.limit`` times the check integral, which the same gradient gives
-        (:func:`tuning.limit_excess`); ``terms["steering_limit"]`` is the penalty
-        stepped on, and ``aux["losses"]`` are the per-sample steering losses."""
+        (:func:`tuning.limit_excess`). The loss is then the sum of the objective's
+        terms: subtracting the steered penalty from the steered loss would leave its
+        round-off, large where the penalty is (the untuned design's kick above the
+        backed-off limits). ``terms["steering_limit"]`` is the penalty stepped on, and
+        ``aux["losses"]`` are the per-sample steering losses."""
+        steering = self.steering_weights
         (loss, aux), (g_params, g_weights) = batch_value_and_grad(
-            (params, self.steering_weights), batch, self.options
+            (params, steering), batch, self.options
         )
         g_params = _zero_frozen(g_params, self.frozen)
-        terms = terms_from_weight_gradient(self.steering_weights, g_weights)
+        terms = terms_from_weight_gradient(steering, g_weights)
         terms["limit_excess"] = limit_excess(g_weights)
         terms["steering_limit"] = terms["limit"]
-        if self.steering_weights is not self.weights:
+        if steering is not self.weights:
             terms["limit"] = self.weights.limit * terms["limit_excess"]
-            loss = loss - terms["steering_limit"] + terms["limit"]
+            loss = sum(terms[name] for name in TERMS)
         return loss, terms, g_params, aux
 
     def evaluate(self, params: TunableParams | None = None) -> dict:
