@@ -30,8 +30,8 @@ _LIMITS_TEXT = {"untuned": "the untuned design's own peak |u_k| on each maneuver
                 "none": "none"}
 _MAX_HOLDOUT = 10**6
 #: --steering-margin's default: the smallest back-off of those measured at which the
-#: decoupled run's last iterates stay inside the limits (benchmarks/README.md, "the
-#: steering margin").
+#: decoupled run's last iterates stay inside the limits (benchmarks/README.md, "What
+#: halves the decoupled run").
 DEFAULT_STEERING_MARGIN = 0.005
 
 _OBJECTIVE_HELP = (
