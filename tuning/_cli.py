@@ -157,8 +157,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "feasibility test and the selection stay on the limits themselves. "
                         "A penalty's minimum lies just outside its limits, so iterates "
                         "riding the limits break them; with the margin they ride a boundary "
-                        "inside. Default 0.005, or 0 with --limit-margin > 0 or --optimizer "
-                        "lbfgs")
+                        f"inside. Default {DEFAULT_STEERING_MARGIN:g}, or 0 with "
+                        "--limit-margin > 0 or --optimizer lbfgs")
     parser.add_argument("--backtrack", type=int_in_range(0, 30), default=0, metavar="K",
                         help="treat the limits as a constraint too: a step that lands outside "
                         "them is halved toward the last feasible iterate, up to K times "

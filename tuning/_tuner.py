@@ -351,7 +351,7 @@ class TuneConfig:
         lr_schedule: ``"constant"`` (default) or ``"cosine"``: the default optimizer's
             step size falls along a half cosine to ``lr_floor * learning_rate`` over
             ``schedule_steps`` updates (:func:`default_optimizer`). ``jaxflex tune``
-            uses ``"cosine"`` over its ``--steps``.
+            uses ``"cosine"`` over its ``--decay-steps`` (100).
         schedule_steps: the updates over which the cosine decays (default 100).
         lr_floor: the cosine's last step size as a fraction of the first (default 0.05).
         switch_lr_scale: factor on the steps of the switching time's logit in the
